@@ -1,0 +1,90 @@
+"""`physlabel ingest`: build a workspace from a folder, ABO or ABO-500 source."""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from physlabel import __version__
+from physlabel.errors import ItemError, UserError
+from physlabel.ingest.abo import AboLayout
+from physlabel.ingest.abo500 import Abo500Layout
+from physlabel.ingest.common import ingest_object
+from physlabel.ingest.folder import FolderLayout
+from physlabel.material_table import load_table
+from physlabel.stages.runner import DONE, FAILED, SKIPPED, StageReport, describe_exception, drive
+from physlabel.workspace import Workspace
+
+log = logging.getLogger(__name__)
+LAYOUTS = ("auto", "folder", "abo", "abo500")
+
+
+def open_layout(src: Path, layout: str, listings: Path | None = None):
+    if not src.is_dir():
+        raise UserError(f"source {src} is not a folder")
+    if layout == "auto":
+        layout = "abo500" if Abo500Layout.detect(src) else "abo" if AboLayout.detect(src) else "folder"
+    if layout == "abo500":
+        return Abo500Layout(src)
+    if layout == "abo":
+        return AboLayout(src, listings)
+    if layout == "folder":
+        return FolderLayout(src)
+    raise UserError(f"unknown layout {layout!r} (choose from {', '.join(LAYOUTS)})")
+
+
+@dataclass(frozen=True)
+class _IngestWork:
+    ws: Workspace
+    reader: Any
+    views: int | None
+    force: bool
+
+    def __call__(self, object_id: str) -> tuple[str, str | None]:
+        ws = self.ws
+        try:
+            if ws.has_record("ingest", object_id) and not self.force:
+                return SKIPPED, None
+            record = ingest_object(ws, self.reader.load_object(object_id), views=self.views)
+        except Exception as exc:
+            reason = describe_exception(exc)
+            ws.record_failure("ingest", object_id, reason)
+            return FAILED, reason
+        ws.write_record("ingest", object_id, {"version": __version__, **record})
+        return DONE, None
+
+
+def ingest(src: str | Path, ws_root: str | Path, *, layout: str = "auto", views: int | None = None,
+           force: bool = False, workers: int = 1, materials: str | Path | None = None,
+           listings: str | Path | None = None, progress: bool = True) -> StageReport:
+    """Build (or extend) workspace `ws_root` from `src`; finished objects are skipped on rerun."""
+    src = Path(src)
+    if views is not None and views < 1:
+        raise UserError("--views must be at least 1")
+    reader = open_layout(src, layout, Path(listings) if listings else None)
+    table = load_table(materials)
+    ws_path = Path(ws_root)
+    if (ws_path / "workspace.json").is_file() and materials is None:
+        table = Workspace.open(ws_path).materials  # keep the table the workspace was built with
+    ws = Workspace.create(ws_path, info={"source": str(src.resolve()), "layout": reader.name,
+                                         "ingest": {"views": views}, "version": __version__}, table=table)
+    ids = reader.list_objects()
+    ids = _drop_duplicates(ws, ids)
+    report = drive("ingest", ids, _IngestWork(ws, reader, views, force), workers=workers, progress=progress)
+    ws.write_report("ingest", {**report.as_dict(), "layout": reader.name, "source": str(src)})
+    return report
+
+
+def _drop_duplicates(ws: Workspace, ids: list[str]) -> list[str]:
+    """Ids equal up to case would share a folder on case-insensitive filesystems: keep the first."""
+    seen: dict[str, str] = {}
+    keep = []
+    for object_id in ids:
+        key = object_id.lower()
+        if key in seen:
+            ws.record_failure("ingest", object_id, f"duplicate object id: {object_id!r} collides with {seen[key]!r}")
+            continue
+        seen[key] = object_id
+        keep.append(object_id)
+    return keep

@@ -1,0 +1,37 @@
+"""The per-workspace pipeline stages: segment, query, refine, rasterize, and run (all)."""
+from __future__ import annotations
+
+import click
+
+from physlabel.labels import LABEL_SOURCES
+from physlabel.stages.rasterize import RasterizeConfig, rasterize as rasterize_ws
+from physlabel.workspace import Workspace
+
+from physlabel.cli.common import force_option, print_report, quiet_option
+
+
+def rasterize_options(f):
+    f = click.option("--labels", type=click.Choice(LABEL_SOURCES), default="auto", show_default=True,
+                     help="Label source: refined labels when present else accepted raw answers (auto), "
+                          "or the source's ground truth (gt).")(f)
+    f = click.option("--shard-size", type=click.IntRange(1), default=1000, show_default=True,
+                     help="Rows (views) per Parquet file.")(f)
+    return f
+
+
+@click.command("rasterize")
+@click.argument("ws", type=click.Path(file_okay=False))
+@rasterize_options
+@force_option
+@quiet_option
+def rasterize(ws, labels, shard_size, force, quiet):
+    """Paint physical values into per-view maps and write Parquet shards to WS/shards/.
+
+    Per part: material-table lookup (density, Poisson ratio, friction), Shore -> Young's
+    modulus clipped to the material's range, Lame and bulk moduli. Parts without an
+    accepted label are invalid (NaN), never zero. Only missing or stale shards are written.
+    """
+    report = rasterize_ws(Workspace.open(ws), RasterizeConfig(labels=labels, shard_size=shard_size),
+                          force=force, progress=not quiet)
+    print_report(report)
+    click.echo(f"shards: {Workspace.open(ws).root / 'shards' / 'data'}")

@@ -1,0 +1,161 @@
+"""Reading view images, masks and depth strictly, with one-line reasons for bad files."""
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from physlabel.errors import ItemError
+
+MAX_PIXELS = 64_000_000  # larger views are refused, not silently resized
+MIN_SIDE = 16
+# Formats whose bytes go into the shards unchanged (when 8-bit RGB/RGBA); others are re-encoded.
+_REUSABLE = {("PNG", "RGB"), ("PNG", "RGBA"), ("JPEG", "RGB")}
+
+
+@dataclass
+class LoadedImage:
+    rgb: np.ndarray  # H x W x 3 uint8
+    alpha: np.ndarray | None  # H x W uint8, None when the file has none
+    data: bytes  # encoded bytes to store (the original when reusable)
+    ext: str  # ".png" or ".jpg", matching `data`
+    reencoded: bool  # True when `data` is not the original file
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.rgb.shape[1], self.rgb.shape[0]
+
+
+def _png_bit_depth(data: bytes) -> int:
+    return data[24] if len(data) > 25 and data[:8] == b"\x89PNG\r\n\x1a\n" else 8
+
+
+def load_image(path: str | Path, *, max_pixels: int = MAX_PIXELS) -> LoadedImage:
+    """Decode fully (so truncated files fail here, not in training) and normalise to 8-bit RGB."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise ItemError(f"missing image {path.name}") from None
+    if not data:
+        raise ItemError(f"image {path.name} is empty (0 bytes)")
+    Image.MAX_IMAGE_PIXELS = None  # we apply our own, clearer limit below
+    try:
+        im = Image.open(io.BytesIO(data))
+        w, h = im.size
+        if w * h > max_pixels:
+            raise ItemError(f"image {path.name} is too large ({w}x{h} > {max_pixels} pixels)")
+        if min(w, h) < MIN_SIDE:
+            raise ItemError(f"image {path.name} is too small ({w}x{h}; need at least {MIN_SIDE} px a side)")
+        im.load()
+    except ItemError:
+        raise
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        raise ItemError(f"image {path.name} is unreadable or truncated ({exc})") from None
+    fmt, mode = im.format, im.mode
+    reusable = (fmt, mode) in _REUSABLE and _png_bit_depth(data) == 8
+    alpha = None
+    if mode in ("RGBA", "LA", "PA") or (mode == "P" and "transparency" in im.info):
+        rgba = im.convert("RGBA")
+        alpha = np.asarray(rgba)[:, :, 3].copy()
+        rgb = np.asarray(rgba.convert("RGB"))
+    elif mode in ("I;16", "I;16B", "I;16L", "I"):
+        arr = np.asarray(im, dtype=np.uint32)
+        peak = 65535 if arr.max(initial=0) > 255 else 255
+        gray = (arr * 255 // peak).astype(np.uint8)
+        rgb = np.repeat(gray[:, :, None], 3, axis=2)
+    else:
+        rgb = np.asarray(im.convert("RGB"))
+    if reusable:
+        ext = ".png" if fmt == "PNG" else ".jpg"
+        return LoadedImage(rgb=rgb, alpha=alpha, data=data, ext=ext, reencoded=False)
+    stack = rgb if alpha is None else np.dstack([rgb, alpha])
+    code = cv2.COLOR_RGB2BGR if alpha is None else cv2.COLOR_RGBA2BGRA
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(stack, code))
+    if not ok:
+        raise ItemError(f"image {path.name} could not be re-encoded")
+    return LoadedImage(rgb=rgb, alpha=alpha, data=buf.tobytes(), ext=".png", reencoded=True)
+
+
+def decode_rgb(data: bytes) -> np.ndarray:
+    """H x W x 3 uint8 RGB from encoded bytes stored in a workspace."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ItemError("stored image is not decodable")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    return decode_rgb(Path(path).read_bytes())
+
+
+def load_mask(path: str | Path, size: tuple[int, int] | None = None, threshold: int = 0) -> np.ndarray:
+    """Boolean mask (value > threshold) of a PNG/JPEG mask, checked against the view size."""
+    path = Path(path)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ItemError(f"mask {path.name} is missing or unreadable")
+    if img.ndim == 3:
+        img = img.max(axis=2)
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        raise ItemError(f"mask {path.name} is {img.shape[1]}x{img.shape[0]}, view is {size[0]}x{size[1]}")
+    return img > threshold
+
+
+def read_label_png(path: str | Path) -> np.ndarray:
+    """An integer id map (uint8/uint16 PNG) as int32."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ItemError(f"id map {Path(path).name} is missing or unreadable")
+    if img.ndim == 3:
+        raise ItemError(f"id map {Path(path).name} must be single-channel")
+    return img.astype(np.int32)
+
+
+def write_label_png(ids: np.ndarray) -> bytes:
+    dtype = np.uint8 if int(ids.max(initial=0)) < 256 else np.uint16
+    ok, buf = cv2.imencode(".png", ids.astype(dtype), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise ItemError("id map could not be encoded")
+    return buf.tobytes()
+
+
+def load_depth(path: str | Path, size: tuple[int, int] | None = None, *,
+               invalid_above: float | None = None) -> np.ndarray:
+    """Metric depth in metres (float32); 0 where unknown. .npy (m), .png (uint16 mm), .exr (m)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".npy":
+            depth = np.load(path, allow_pickle=False)
+        elif suffix == ".png":
+            raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            if raw is None or raw.dtype != np.uint16:
+                raise ItemError(f"depth {path.name} must be a uint16 PNG in millimetres")
+            depth = raw.astype(np.float32) / 1000.0
+        elif suffix == ".exr":
+            depth = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
+            if depth is None:
+                raise ItemError(f"depth {path.name} is unreadable (EXR)")
+            if depth.ndim == 3:
+                depth = depth[:, :, 0]
+        else:
+            raise ItemError(f"depth {path.name}: unsupported format {suffix}")
+    except ItemError:
+        raise
+    except (OSError, ValueError) as exc:
+        raise ItemError(f"depth {path.name} is unreadable ({exc})") from None
+    depth = np.asarray(depth, dtype=np.float32)
+    if depth.ndim != 2:
+        raise ItemError(f"depth {path.name} must be a 2-D map, got shape {depth.shape}")
+    if size is not None and (depth.shape[1], depth.shape[0]) != tuple(size):
+        raise ItemError(f"depth {path.name} is {depth.shape[1]}x{depth.shape[0]}, view is {size[0]}x{size[1]}")
+    bad = ~np.isfinite(depth) | (depth < 0)
+    if invalid_above is not None:
+        bad |= depth >= invalid_above
+    depth[bad] = 0.0
+    return depth

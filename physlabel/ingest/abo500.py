@@ -1,0 +1,83 @@
+"""NeRF2Physics ABO-500 scenes (docs/layouts.md, `abo500`)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from physlabel.errors import ItemError
+from physlabel.fsutil import safe_join
+from physlabel.ingest.common import SourceObject, SourceView
+
+_SPLIT_NAMES = {"train": "train", "val": "validation", "validation": "validation", "test": "test"}
+
+
+def opengl_to_opencv(c2w) -> list[list[float]]:
+    """nerfstudio camera-to-world (OpenGL: y up, z backward) to OpenCV axes."""
+    P = np.asarray(c2w, dtype=np.float64).reshape(4, 4).copy()
+    P[:3, 1:3] *= -1
+    return P.tolist()
+
+
+class Abo500Layout:
+    name = "abo500"
+
+    def __init__(self, src: Path):
+        self.src = Path(src)
+        self._splits: dict[str, str] | None = None
+        self._weights: dict[str, float] | None = None
+
+    @staticmethod
+    def detect(src: Path) -> bool:
+        return (Path(src) / "scenes").is_dir() and (Path(src) / "splits.json").is_file()
+
+    def list_objects(self) -> list[str]:
+        return sorted(p.name for p in (self.src / "scenes").iterdir() if p.is_dir())
+
+    def splits(self) -> dict[str, str]:
+        if self._splits is None:
+            self._splits = {}
+            path = self.src / "splits.json"
+            if path.is_file():
+                for key, scenes in json.loads(path.read_text()).items():
+                    split = _SPLIT_NAMES.get(key)
+                    for scene in scenes if split else []:
+                        self._splits[scene] = split
+        return self._splits
+
+    def weights(self) -> dict[str, float]:
+        if self._weights is None:
+            path = self.src / "filtered_product_weights.json"
+            self._weights = json.loads(path.read_text()) if path.is_file() else {}
+        return self._weights
+
+    def load_object(self, object_id: str) -> SourceObject:
+        root = safe_join(self.src / "scenes", object_id)
+        try:
+            tf = json.loads((root / "transforms.json").read_text())
+            frames = tf["frames"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ItemError(f"transforms.json is unreadable or has no frames ({exc})") from None
+        views, errors = [], []
+        for i, frame in enumerate(frames):
+            try:
+                image = safe_join(root, frame["file_path"])
+            except (ItemError, KeyError, TypeError) as exc:
+                errors.append({"view": f"frame{i}", "reason": f"frame {i}: {exc}"})
+                continue
+            name = image.stem
+            try:
+                fx, fy = frame.get("fl_x", tf["fl_x"]), frame.get("fl_y", tf["fl_y"])
+                cx, cy = frame.get("cx", tf["cx"]), frame.get("cy", tf["cy"])
+                c2w = opengl_to_opencv(frame["transform_matrix"])
+            except (KeyError, ValueError, TypeError):
+                errors.append({"view": name, "reason": f"inconsistent cameras: frame {i} lacks intrinsics or transform_matrix"})
+                continue
+            w, h = frame.get("w", tf.get("w")), frame.get("h", tf.get("h"))
+            views.append(SourceView(name=name, image=image, K=[[fx, 0, cx], [0, fy, cy], [0, 0, 1]], c2w=c2w,
+                                    declared_size=(w, h) if w and h else None))
+        item_id = object_id.split("_")[0]
+        mass = self.weights().get(item_id)
+        return SourceObject(object_id=object_id, views=views, mass_kg=float(mass) if mass is not None else None,
+                            split=self.splits().get(object_id), view_errors=errors, source=f"abo500:{object_id}")

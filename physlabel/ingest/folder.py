@@ -1,0 +1,90 @@
+"""The generic layout: SRC/<object_id>/ of view images (docs/layouts.md, `folder`)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from physlabel.errors import ItemError
+from physlabel.fsutil import safe_join
+from physlabel.ingest.common import SourceObject, SourceView
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+DEPTH_EXTS = (".npy", ".png", ".exr")
+
+
+def _read_json(path: Path, what: str) -> dict:
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ItemError(f"{what} is not valid JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise ItemError(f"{what} must hold a JSON object")
+    return doc
+
+
+def _first_existing(folder: Path, stem: str, exts: tuple[str, ...]) -> Path | None:
+    for ext in exts:
+        p = folder / f"{stem}{ext}"
+        if p.is_file():
+            return p
+    return None
+
+
+class FolderLayout:
+    name = "folder"
+
+    def __init__(self, src: Path):
+        self.src = Path(src)
+
+    def list_objects(self) -> list[str]:
+        return sorted(p.name for p in self.src.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+    def load_object(self, object_id: str) -> SourceObject:
+        root = safe_join(self.src, object_id)
+        images: dict[str, Path] = {}
+        errors: list[dict[str, str]] = []
+        for p in sorted(root.iterdir()):
+            if p.is_file() and p.suffix.lower() in IMAGE_EXTS:
+                if p.stem in images:
+                    errors.append({"view": p.stem, "reason": f"two images for view {p.stem} ({images[p.stem].name}, {p.name}); kept the first"})
+                    continue
+                images[p.stem] = p
+        cameras = {}
+        if (root / "cameras.json").is_file():
+            cams = _read_json(root / "cameras.json", "cameras.json").get("views", {})
+            if not isinstance(cams, dict):
+                raise ItemError("cameras.json: 'views' must map view names to cameras")
+            cameras = cams
+            for name, cam in cams.items():
+                if isinstance(cam, dict) and "file" in cam:
+                    path = safe_join(root, cam["file"])  # a camera file may name its image
+                    images.setdefault(name, path)
+                if name not in images:
+                    errors.append({"view": name, "reason": f"missing view: cameras.json names {name} but no image exists"})
+        meta = _read_json(root / "meta.json", "meta.json") if (root / "meta.json").is_file() else {}
+        gt = None
+        if (root / "gt" / "parts.json").is_file():
+            gt = _read_json(root / "gt" / "parts.json", "gt/parts.json").get("parts")
+            if not isinstance(gt, dict):
+                raise ItemError("gt/parts.json must hold {\"parts\": {id: {...}}}")
+        views = []
+        for name, image in sorted(images.items()):
+            cam = cameras.get(name) or {}
+            if not isinstance(cam, dict):
+                errors.append({"view": name, "reason": f"inconsistent cameras: entry for {name} is not an object"})
+                continue
+            declared = (cam["width"], cam["height"]) if "width" in cam and "height" in cam else None
+            views.append(SourceView(
+                name=name, image=image, K=cam.get("K"), c2w=cam.get("c2w"), declared_size=declared,
+                mask=_first_existing(root / "masks", name, (".png",)),
+                depth=_first_existing(root / "depth", name, DEPTH_EXTS),
+                gt_parts=_first_existing(root / "gt" / "parts", name, (".png",)) if gt is not None else None,
+            ))
+        if not views and not errors:
+            errors.append({"view": "-", "reason": f"no view images ({', '.join(IMAGE_EXTS)}) in {object_id}/"})
+        return SourceObject(object_id=object_id, views=views, mass_kg=meta.get("mass_kg"), split=meta.get("split"),
+                            gt_parts=gt, view_errors=errors, source=f"folder:{object_id}")
+
+    @staticmethod
+    def detect(src: Path) -> bool:
+        return any(p.is_dir() for p in Path(src).iterdir())

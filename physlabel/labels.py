@@ -1,0 +1,100 @@
+"""Which part map and which label each view's pixels get, from the workspace records.
+
+Label sources, in the order `auto` tries them: `refined` (refine.json), `raw` (accepted
+query answers), and on request `gt` (the source's ground truth, with its own part maps).
+Record formats: docs/workspace.md.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from physlabel.errors import ItemError
+from physlabel.imageio import load_mask, read_label_png
+from physlabel.workspace import Workspace
+
+LABEL_SOURCES = ("auto", "refined", "raw", "gt")
+ACCEPTED = "accepted"  # query answer status that downstream stages use
+
+
+@dataclass(frozen=True)
+class PartLabel:
+    material: str
+    shore: float | None  # reading 0-100 on shore_scale; None = the material's typical value
+    shore_scale: str | None
+    source: str  # refined | raw | gt
+
+
+def shore_midpoint(answer: dict[str, Any]) -> float | None:
+    lo, hi = answer.get("shore_min"), answer.get("shore_max")
+    if lo is None or hi is None:
+        return None
+    return (float(lo) + float(hi)) / 2.0
+
+
+def resolve_source(ws: Workspace, object_id: str, source: str) -> str:
+    """The concrete source `auto` means for this object (refined, else raw)."""
+    if source != "auto":
+        return source
+    if ws.has_record("refine", object_id):
+        return "refined"
+    if ws.has_record("query", object_id):
+        return "raw"
+    raise ItemError("no labels yet: run `physlabel query` (and `refine`) first")
+
+
+def upstream_stages(source: str) -> tuple[str, ...]:
+    return {"refined": ("ingest", "segment", "query", "refine"), "raw": ("ingest", "segment", "query"),
+            "gt": ("ingest",)}[source]
+
+
+def part_labels(ws: Workspace, object_id: str, source: str) -> dict[tuple[str, int], PartLabel]:
+    """(view, part id) -> label, for one concrete source."""
+    if source == "gt":
+        gt = (ws.object_record(object_id).get("gt") or {}).get("parts")
+        if gt is None:
+            raise ItemError("no ground truth in this object")
+        labels = {}
+        for view in ws.object_record(object_id)["views"]:
+            for pid, part in gt.items():
+                labels[(view["name"], int(pid))] = PartLabel(part["material"], part.get("shore"), part.get("shore_scale"), "gt")
+        return labels
+    if source == "refined":
+        record = ws.read_record("refine", object_id)
+        if record is None:
+            raise ItemError("no refine record")
+        return {(l["view"], int(l["part"])): PartLabel(l["material"], shore_midpoint(l), l.get("shore_scale"),
+                                                       "refined" if l.get("refined") else "raw")
+                for l in record.get("labels", []) if l.get("material")}
+    if source == "raw":
+        record = ws.read_record("query", object_id)
+        if record is None:
+            raise ItemError("no query record")
+        return {(a["view"], int(a["part"])): PartLabel(a["material"], shore_midpoint(a), a.get("shore_scale"), "raw")
+                for a in record.get("answers", []) if a.get("status") == ACCEPTED}
+    raise ValueError(f"unknown label source {source!r}")
+
+
+def view_part_map(ws: Workspace, object_id: str, view: dict[str, Any], source: str) -> tuple[np.ndarray, np.ndarray]:
+    """(foreground bool HxW, part ids int32 HxW, 0 = no part) for one view entry."""
+    size = (view["width"], view["height"])
+    if source == "gt":
+        if not view.get("gt_parts"):
+            raise ItemError(f"view {view['name']} has no ground-truth part map")
+        parts = read_label_png(ws.object_file(object_id, view["gt_parts"]))
+        fg = parts > 0
+        if view.get("mask"):
+            fg |= load_mask(ws.object_file(object_id, view["mask"]), size)
+        return fg, parts
+    seg = ws.read_record("segment", object_id)
+    entry = (seg or {}).get("views", {}).get(view["name"])
+    if not entry or entry.get("status") != "ok":
+        reason = (entry or {}).get("reason", "not segmented")
+        raise ItemError(f"view {view['name']} has no part map ({reason})")
+    parts = read_label_png(ws.object_file(object_id, entry["parts"]))
+    if (parts.shape[1], parts.shape[0]) != size:
+        raise ItemError(f"view {view['name']}: part map size differs from the image")
+    fg = load_mask(ws.object_file(object_id, entry["foreground"]), size) if entry.get("foreground") else parts > 0
+    return fg | (parts > 0), parts

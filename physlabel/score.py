@@ -1,0 +1,168 @@
+"""`physlabel score`: what can be scored so far against the source's ground truth.
+
+Each scorer returns one section of the report (or None when its inputs are missing);
+later stages add scorers to SCORERS. JSON keys: docs/scoring.md.
+"""
+from __future__ import annotations
+
+import collections
+from typing import Any, Callable
+
+import numpy as np
+
+from physlabel.errors import ItemError, UserError
+from physlabel.imageio import read_label_png
+from physlabel.labels import ACCEPTED, part_labels, view_part_map
+from physlabel.metrics import MetricAccumulator
+from physlabel.shards import PROPERTIES, decode_row, iter_rows, shard_files
+from physlabel.stages.rasterize import PhysicsCache, paint_view
+from physlabel.workspace import Workspace
+
+MIN_OVERLAP_IOU = 0.5  # a ground-truth part is "found" when some predicted part reaches this IoU
+
+
+def _gt_views(ws: Workspace):
+    """(object_id, record, view entry, gt part map) for every view with ground truth."""
+    for object_id in ws.object_ids():
+        record = ws.object_record(object_id)
+        if not record.get("gt"):
+            continue
+        for view in record["views"]:
+            if view.get("gt_parts"):
+                yield object_id, record, view, read_label_png(ws.object_file(object_id, view["gt_parts"]))
+
+
+def score_segmentation(ws: Workspace) -> dict[str, Any] | None:
+    """Mean best-match IoU of ground-truth parts; over- and under-segmentation counts."""
+    ious, over, under, views, gt_parts = [], 0, 0, 0, 0
+    for object_id, _, view, gt in _gt_views(ws):
+        try:
+            _, pred = view_part_map(ws, object_id, view, "raw")
+        except ItemError:
+            continue
+        views += 1
+        gt_ids = [g for g in np.unique(gt) if g > 0]
+        pred_ids = [p for p in np.unique(pred) if p > 0]
+        # Contingency table of pixel counts between ground-truth and predicted ids.
+        n_gt, n_pred = int(gt.max()) + 1, int(pred.max()) + 1
+        joint = np.bincount(gt.ravel().astype(np.int64) * n_pred + pred.ravel(), minlength=n_gt * n_pred).reshape(n_gt, n_pred)
+        area_gt, area_pred = joint.sum(1), joint.sum(0)
+        for g in gt_ids:
+            inter = joint[g, 1:]
+            union = area_gt[g] + area_pred[1:] - inter
+            iou = inter / np.maximum(union, 1)
+            ious.append(float(iou.max()) if iou.size else 0.0)
+            # under-segmentation: this part's best predicted part mostly covers other parts too
+            gt_parts += 1
+        for p in pred_ids:
+            share = joint[1:, p] / max(area_pred[p], 1)
+            if share.size and (share > 0.2).sum() > 1:
+                under += 1
+        for g in gt_ids:
+            share = joint[g, 1:] / max(area_gt[g], 1)
+            if (share > 0.2).sum() > 1:
+                over += 1
+    if not views:
+        return None
+    ious_arr = np.asarray(ious)
+    return {"views": views, "gt_parts": gt_parts, "mean_best_iou": float(ious_arr.mean()) if ious else None,
+            "found_at_iou_0.5": float((ious_arr >= MIN_OVERLAP_IOU).mean()) if ious else None,
+            "over_segmented_gt_parts": over, "under_segmented_pred_parts": under,
+            "aggregation": "mean over ground-truth parts of all views"}
+
+
+def _majority_gt_material(gt: np.ndarray, pred: np.ndarray, gt_material: dict[int, str]) -> dict[int, str]:
+    """Per predicted part, the ground-truth material covering most of its pixels."""
+    out = {}
+    for p in np.unique(pred):
+        if p <= 0:
+            continue
+        ids, counts = np.unique(gt[pred == p], return_counts=True)
+        votes: collections.Counter = collections.Counter()
+        for g, c in zip(ids.tolist(), counts.tolist()):
+            if g > 0 and g in gt_material:
+                votes[gt_material[g]] += c
+        if votes:
+            out[int(p)] = votes.most_common(1)[0][0]
+    return out
+
+
+def score_materials(ws: Workspace) -> dict[str, Any] | None:
+    """Part-material accuracy of raw (accepted query answers) and refined labels."""
+    stats = {s: collections.Counter() for s in ("raw", "refined")}
+    for object_id, record, view, gt in _gt_views(ws):
+        gt_material = {int(k): v["material"] for k, v in record["gt"]["parts"].items()}
+        try:
+            _, pred = view_part_map(ws, object_id, view, "raw")
+        except ItemError:
+            continue
+        truth = _majority_gt_material(gt, pred, gt_material)
+        for source, stage in (("raw", "query"), ("refined", "refine")):
+            if not ws.has_record(stage, object_id):
+                continue
+            labels = part_labels(ws, object_id, source)
+            for pid, material in truth.items():
+                stats[source]["parts"] += 1
+                label = labels.get((view["name"], pid))
+                if label is None:
+                    continue
+                stats[source]["labelled"] += 1
+                stats[source]["correct"] += label.material == material
+    out = {}
+    for source, c in stats.items():
+        if c["parts"]:
+            out[source] = {"accuracy": c["correct"] / c["labelled"] if c["labelled"] else None,
+                           "accuracy_over_all_parts": c["correct"] / c["parts"],
+                           "coverage": c["labelled"] / c["parts"], "parts": c["parts"]}
+    return out or None
+
+
+def score_maps(ws: Workspace) -> dict[str, Any] | None:
+    """Errors of the rasterized shard maps against maps painted from the ground truth."""
+    files = shard_files(ws.root / "shards" / "data")
+    if not files:
+        return None
+    physics = PhysicsCache(ws.materials)
+    acc = {name: MetricAccumulator() for name in ("friction", "shore", "youngs_modulus", "density")}
+    cache: dict[str, Any] = {}
+    gt_pixels = covered = 0
+    for row in iter_rows(files):
+        object_id = row["object_id"]
+        if object_id not in cache:
+            record = ws.object_record(object_id)
+            cache.clear()
+            cache[object_id] = (record, part_labels(ws, object_id, "gt") if record.get("gt") else None)
+        record, gt_labels = cache[object_id]
+        if gt_labels is None:
+            continue
+        view = next((v for v in record["views"] if v["name"] == row["view"]), None)
+        if view is None or not view.get("gt_parts"):
+            continue
+        fg, parts = view_part_map(ws, object_id, view, "gt")
+        index, palette = paint_view(fg, parts, {p: l for (v, p), l in gt_labels.items() if v == view["name"]}, physics)
+        pred = decode_row(row, with_image=False)
+        truth_valid = index > 0
+        both = truth_valid & pred["valid"]
+        gt_pixels += int(truth_valid.sum())
+        covered += int(both.sum())
+        for name, a in acc.items():
+            values = np.asarray([np.nan if e.values is None else e.values[name] for e in palette], np.float64)
+            a.add(pred[name][both], values[index][both])
+    if not gt_pixels:
+        return None
+    return {"properties": {k: a.result() for k, a in acc.items()},
+            "coverage": covered / gt_pixels, "gt_pixels": gt_pixels,
+            "aggregation": "plain mean over ground-truth foreground pixels that carry a label; shore on the 0-200 axis"}
+
+
+SCORERS: list[tuple[str, Callable[[Workspace], dict[str, Any] | None]]] = [
+    ("segmentation", score_segmentation),
+    ("materials", score_materials),
+    ("maps", score_maps),
+]
+
+
+def score(ws: Workspace) -> dict[str, Any]:
+    if not any(ws.object_record(o).get("gt") for o in ws.object_ids()):
+        raise UserError(f"{ws.root}: no object carries ground truth; nothing to score")
+    return {name: fn(ws) for name, fn in SCORERS}

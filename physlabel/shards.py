@@ -1,0 +1,265 @@
+"""Training shards: Hugging Face-compatible Parquet files, one row per view.
+
+Property maps are piecewise constant (one value per labelled part), so a view stores them
+as a palette: a PNG of palette indices (`label_index`) plus one list per property with a
+value per index. That is lossless, about 1000x smaller than dense float32 maps, and fast
+to write. `decode_row` turns a row back into dense H x W arrays. Layout: docs/shards.md.
+"""
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Sequence
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from physlabel.fsutil import atomic_path
+
+SPLITS = ("train", "validation", "test")
+# Float properties per palette entry, with their unit (written to the dataset card).
+PROPERTIES = {
+    "friction": "kinetic friction coefficient (dimensionless)",
+    "shore": "Shore hardness on the 0-200 axis (A: 0-100, D: 100-200)",
+    "youngs_modulus": "Young's modulus E, Pa",
+    "density": "density rho, kg/m^3",
+    "poisson": "Poisson's ratio nu (clamped to <= 0.49)",
+    "lame_lambda": "Lame's first parameter lambda, Pa",
+    "shear_modulus": "shear modulus (Lame mu), Pa",
+    "bulk_modulus": "bulk modulus K, Pa",
+}
+_IMAGE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+
+SCHEMA_FIELDS = [
+    ("image", _IMAGE, {"_type": "Image"}),
+    ("object_id", pa.string(), None),
+    ("view", pa.string(), None),
+    ("split", pa.string(), None),
+    ("width", pa.int32(), None),
+    ("height", pa.int32(), None),
+    ("label_index", _IMAGE, {"_type": "Image"}),
+    ("part_id", pa.list_(pa.int32()), None),
+    ("material_id", pa.list_(pa.int32()), None),
+    ("material", pa.list_(pa.string()), None),
+    ("label_source", pa.list_(pa.string()), None),
+    *[(name, pa.list_(pa.float32()), None) for name in PROPERTIES],
+    ("shore_scale", pa.list_(pa.string()), None),
+    ("K", pa.list_(pa.float64()), None),
+    ("c2w", pa.list_(pa.float64()), None),
+    ("mass_kg", pa.float64(), None),
+]
+
+
+def _hf_feature(arrow_type: pa.DataType, override: dict | None) -> dict:
+    if override is not None:
+        return override
+    if pa.types.is_list(arrow_type):
+        return {"feature": _hf_feature(arrow_type.value_type, None), "_type": "Sequence"}
+    names = {pa.string(): "string", pa.int32(): "int32", pa.float32(): "float32", pa.float64(): "float64"}
+    return {"dtype": names[arrow_type], "_type": "Value"}
+
+
+def arrow_schema() -> pa.Schema:
+    """The shard schema, with the `huggingface` metadata that makes `datasets` decode images."""
+    features = {name: _hf_feature(t, hf) for name, t, hf in SCHEMA_FIELDS}
+    meta = {"huggingface": json.dumps({"info": {"features": features}})}
+    return pa.schema([pa.field(name, t) for name, t, _ in SCHEMA_FIELDS], metadata=meta)
+
+
+@dataclass
+class PaletteEntry:
+    """Values shared by every pixel of one palette index. None/NaN = no accepted label."""
+
+    part_id: int = -1
+    material_id: int = -1
+    material: str | None = None
+    label_source: str | None = None
+    shore_scale: str | None = None
+    values: dict[str, float] | None = None  # PROPERTIES -> value; None = invalid
+
+
+def encode_index_png(index: np.ndarray) -> bytes:
+    """Lossless PNG of palette indices (uint8, or uint16 above 255 entries)."""
+    dtype = np.uint8 if int(index.max(initial=0)) < 256 else np.uint16
+    ok, buf = cv2.imencode(".png", index.astype(dtype), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise ValueError("PNG encoding of the label index failed")
+    return buf.tobytes()
+
+
+def make_row(*, object_id: str, view: str, split: str, image_bytes: bytes, image_name: str,
+             index: np.ndarray, palette: Sequence[PaletteEntry], K: np.ndarray | None = None,
+             c2w: np.ndarray | None = None, mass_kg: float | None = None) -> dict[str, Any]:
+    """One shard row. `index` is H x W of palette indices, 0 = background."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, not {split!r}")
+    h, w = index.shape
+    row: dict[str, Any] = {
+        "image": {"bytes": image_bytes, "path": image_name},
+        "object_id": object_id, "view": view, "split": split, "width": w, "height": h,
+        "label_index": {"bytes": encode_index_png(index), "path": f"{object_id}/{view}_index.png"},
+        "part_id": [e.part_id for e in palette],
+        "material_id": [e.material_id for e in palette],
+        "material": [e.material for e in palette],
+        "label_source": [e.label_source for e in palette],
+        "shore_scale": [e.shore_scale for e in palette],
+        "K": None if K is None else [float(v) for v in np.asarray(K).ravel()],
+        "c2w": None if c2w is None else [float(v) for v in np.asarray(c2w).ravel()],
+        "mass_kg": None if mass_kg is None or not math.isfinite(mass_kg) else float(mass_kg),
+    }
+    for name in PROPERTIES:
+        row[name] = [math.nan if e.values is None else float(e.values[name]) for e in palette]
+    return row
+
+
+def write_shard(path: str | Path, rows: Iterable[dict[str, Any]], *, row_group_size: int = 128,
+                extra_metadata: dict[str, str] | None = None) -> int:
+    """Write rows to one Parquet file atomically (temp name, then rename). Returns the row count.
+
+    Rows are written a row group at a time, so memory is bounded by `row_group_size`.
+    """
+    schema = arrow_schema()
+    if extra_metadata:
+        schema = schema.with_metadata({**schema.metadata, **{k.encode(): v.encode() for k, v in extra_metadata.items()}})
+    count = 0
+    with atomic_path(path) as tmp:
+        # Media bytes are already compressed (PNG/JPEG); zstd still shrinks the lists well.
+        with pq.ParquetWriter(tmp, schema, compression="zstd", use_dictionary=False) as writer:
+            batch: list[dict[str, Any]] = []
+            for row in rows:
+                batch.append(row)
+                if len(batch) >= row_group_size:
+                    writer.write_table(pa.Table.from_pylist(batch, schema=schema))
+                    count += len(batch)
+                    batch = []
+            if batch or count == 0:
+                writer.write_table(pa.Table.from_pylist(batch, schema=schema))
+                count += len(batch)
+    return count
+
+
+def shard_name(split: str, index: int, total: int) -> str:
+    return f"{split}-{index:05d}-of-{total:05d}.parquet"
+
+
+def shard_files(data_dir: str | Path, split: str | None = None) -> list[Path]:
+    pattern = f"{split}-*.parquet" if split else "*.parquet"
+    return sorted(Path(data_dir).glob(pattern))
+
+
+def iter_rows(paths: Iterable[str | Path], columns: list[str] | None = None,
+              batch_size: int = 32) -> Iterator[dict[str, Any]]:
+    """Stream rows from shard files (bounded memory: one batch at a time)."""
+    for path in paths:
+        pf = pq.ParquetFile(path)
+        for batch in pf.iter_batches(batch_size=batch_size, columns=columns):
+            yield from batch.to_pylist()
+
+
+def _media_bytes(value: Any) -> bytes:
+    """Bytes of an Image cell from pyarrow ({"bytes", "path"}) or datasets (a PIL image)."""
+    if isinstance(value, dict):
+        return value["bytes"]
+    if hasattr(value, "save"):  # PIL image, as `datasets` decodes it
+        buf = io.BytesIO()
+        value.save(buf, format="PNG")
+        return buf.getvalue()
+    raise TypeError(f"not an image cell: {type(value).__name__}")
+
+
+def decode_index(value: Any) -> np.ndarray:
+    if hasattr(value, "save") and not isinstance(value, dict):
+        return np.asarray(value).astype(np.int64)
+    data = np.frombuffer(_media_bytes(value), np.uint8)
+    index = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if index is None:
+        raise ValueError("label_index is not a readable PNG")
+    return index.astype(np.int64)
+
+
+def decode_image(value: Any) -> np.ndarray:
+    """H x W x 3 uint8 RGB of the row's image (alpha dropped)."""
+    if hasattr(value, "convert") and not isinstance(value, dict):
+        return np.asarray(value.convert("RGB"))
+    img = cv2.imdecode(np.frombuffer(_media_bytes(value), np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError("image is not decodable")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def decode_row(row: dict[str, Any], *, with_image: bool = True) -> dict[str, np.ndarray]:
+    """Dense maps of one row: every property as float32 H x W (NaN = invalid), plus
+    `mask` (foreground, bool), `valid` (labelled foreground, bool), `part_id` and
+    `material_id` (int32, -1 = none), and `image` (H x W x 3 uint8) when asked."""
+    index = decode_index(row["label_index"])
+    out: dict[str, np.ndarray] = {}
+    for name in PROPERTIES:
+        out[name] = np.asarray(row[name], dtype=np.float32)[index]
+    out["part_id"] = np.asarray(row["part_id"], dtype=np.int32)[index]
+    out["material_id"] = np.asarray(row["material_id"], dtype=np.int32)[index]
+    out["mask"] = index > 0
+    out["valid"] = out["mask"] & np.isfinite(out["friction"])
+    if with_image:
+        out["image"] = decode_image(row["image"])
+    return out
+
+
+def write_dataset_card(shards_dir: str | Path, *, counts: dict[str, dict[str, int]],
+                       materials: list[dict[str, Any]], source: str) -> None:
+    """README.md (dataset card) and dataset_info.json beside data/."""
+    from physlabel.fsutil import atomic_write_text
+
+    shards_dir = Path(shards_dir)
+    info = {
+        "description": "physlabel pseudo-label shards: one row per view, palette-encoded property maps",
+        "source": source,
+        "features": json.loads(arrow_schema().metadata[b"huggingface"])["info"]["features"],
+        "units": PROPERTIES,
+        "encoding": "label_index PNG of palette indices (0 = background); property lists hold one value per index; NaN = no accepted label",
+        "splits": counts,
+        "materials": materials,
+    }
+    atomic_write_text(shards_dir / "dataset_info.json", json.dumps(info, indent=2) + "\n")
+    lines = [
+        "---",
+        "configs:",
+        "- config_name: default",
+        "  data_files:",
+        *[f"  - split: {s}\n    path: data/{s}-*.parquet" for s in SPLITS if counts.get(s, {}).get("rows")],
+        "---",
+        "# physlabel pseudo-label shards",
+        "",
+        f"Source workspace: `{source}`. One row per view; written by `physlabel rasterize`.",
+        "",
+        "| split | objects | views | files |",
+        "|---|---|---|---|",
+        *[f"| {s} | {c.get('objects', 0)} | {c.get('rows', 0)} | {c.get('files', 0)} |" for s, c in counts.items()],
+        "",
+        "## Encoding",
+        "",
+        "Maps are palette-encoded and lossless: `label_index` is a PNG (uint8, or uint16 above",
+        "255 entries) of indices, 0 = background; each property column is a list with one value",
+        "per index. A dense map is `np.asarray(row[prop], np.float32)[index]`; NaN marks",
+        "foreground without an accepted label (invalid, never zero). `physlabel.shards.decode_row`",
+        "does this for pyarrow and `datasets` rows.",
+        "",
+        "## Properties and units",
+        "",
+        *[f"- `{k}`: {v}" for k, v in PROPERTIES.items()],
+        "- `shore_scale`: `A` or `D` per entry; `material_id` / `material`: see below; `label_source`: refined, raw or gt",
+        "- `K` (9, row-major) and `c2w` (16, row-major, camera-to-world, OpenCV axes, metres); `mass_kg` (nullable)",
+        "",
+        "## Materials",
+        "",
+        "| id | material |",
+        "|---|---|",
+        *[f"| {m['id']} | {m['name']} |" for m in materials],
+        "",
+    ]
+    atomic_write_text(shards_dir / "README.md", "\n".join(lines))

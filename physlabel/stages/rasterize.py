@@ -1,0 +1,225 @@
+"""Rasterize: per-part labels -> physical values -> palette-encoded maps in Parquet shards.
+
+The shard plan is fixed before any work (objects sorted by id, grouped by split, at most
+`shard_size` rows a file, an object never split across files unless it alone is larger),
+so file names and contents do not depend on workers or on where a previous run stopped.
+Each shard carries a fingerprint of its inputs; a rerun rewrites only missing or stale
+shards. Memory is bounded by one row group of rows.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from physlabel import __version__
+from physlabel.errors import ItemError, UserError
+from physlabel.fsutil import atomic_write_json, read_json
+from physlabel.labels import LABEL_SOURCES, PartLabel, part_labels, resolve_source, upstream_stages, view_part_map
+from physlabel.material_table import MaterialTable
+from physlabel.physics import part_physics
+from physlabel.shards import PROPERTIES, SPLITS, PaletteEntry, make_row, shard_files, shard_name, write_dataset_card, write_shard
+from physlabel.stages.runner import DONE, FAILED, SKIPPED, StageReport, describe_exception
+from physlabel.workspace import Workspace
+
+log = logging.getLogger(__name__)
+FINGERPRINT_KEY = "physlabel_fingerprint"
+
+
+@dataclass(frozen=True)
+class RasterizeConfig:
+    labels: str = "auto"  # auto | refined | raw | gt
+    shard_size: int = 1000  # rows (views) per file
+    row_group_size: int = 128
+
+    def __post_init__(self):
+        if self.labels not in LABEL_SOURCES:
+            raise UserError(f"--labels must be one of {', '.join(LABEL_SOURCES)}")
+        if self.shard_size < 1 or self.row_group_size < 1:
+            raise UserError("--shard-size and --row-group-size must be at least 1")
+
+
+class PhysicsCache:
+    """part_physics per (material, reading, scale): parts repeat across views and objects."""
+
+    def __init__(self, table: MaterialTable):
+        self.table = table
+        self._cache: dict[tuple, PaletteEntry] = {}
+
+    def entry(self, label: PartLabel, part_id: int) -> PaletteEntry:
+        key = (label.material, label.shore, label.shore_scale, label.source)
+        base = self._cache.get(key)
+        if base is None:
+            material = self.table[label.material]
+            phys = part_physics(material, label.shore, label.shore_scale)
+            base = PaletteEntry(material_id=phys.material_id, material=phys.material, label_source=label.source,
+                                shore_scale=phys.shore_scale, values={k: getattr(phys, k) for k in PROPERTIES})
+            self._cache[key] = base
+        return PaletteEntry(part_id=part_id, material_id=base.material_id, material=base.material,
+                            label_source=base.label_source, shore_scale=base.shore_scale, values=base.values)
+
+
+def paint_view(fg: np.ndarray, parts: np.ndarray, labels: dict[int, PartLabel],
+               physics: PhysicsCache) -> tuple[np.ndarray, list[PaletteEntry]]:
+    """Palette index map and palette for one view. Unlabelled parts get NaN entries."""
+    ids = np.unique(parts[fg & (parts > 0)])
+    palette = [PaletteEntry()]  # 0 = background
+    lut = np.zeros(int(parts.max(initial=0)) + 1, dtype=np.int32)
+    for pid in ids.tolist():
+        label = labels.get(pid)
+        if label is not None and label.material in physics.table.by_name:
+            palette.append(physics.entry(label, pid))
+        else:
+            palette.append(PaletteEntry(part_id=pid))
+        lut[pid] = len(palette) - 1
+    index = lut[np.clip(parts, 0, None)]
+    orphans = fg & (parts <= 0)
+    if orphans.any():  # foreground the segmentation left without a part: invalid, not background
+        palette.append(PaletteEntry())
+        index[orphans] = len(palette) - 1
+    index[~fg] = 0
+    return index, palette
+
+
+def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCache) -> list[dict[str, Any]]:
+    record = ws.object_record(object_id)
+    labels = part_labels(ws, object_id, source)
+    rows = []
+    for view in record["views"]:
+        fg, parts = view_part_map(ws, object_id, view, source)
+        view_labels = {pid: lab for (v, pid), lab in labels.items() if v == view["name"]}
+        index, palette = paint_view(fg, parts, view_labels, physics)
+        image_path = ws.object_file(object_id, view["image"])
+        rows.append(make_row(
+            object_id=object_id, view=view["name"], split=record["split"], image_bytes=image_path.read_bytes(),
+            image_name=f"{object_id}/{image_path.name}", index=index, palette=palette,
+            K=view.get("K"), c2w=view.get("c2w"), mass_kg=record.get("mass_kg")))
+    return rows
+
+
+def _object_fingerprint(ws: Workspace, object_id: str, source: str) -> str:
+    parts = [object_id, source] + [f"{s}:{ws.record_fingerprint(s, object_id)}" for s in upstream_stages(source)]
+    return "|".join(parts)
+
+
+def plan_shards(ws: Workspace, config: RasterizeConfig) -> tuple[dict[str, Any], dict[str, str]]:
+    """The shard plan and the objects left out with their reason."""
+    table_hash = hashlib.sha1((ws.root / "materials.toml").read_bytes()).hexdigest()[:12]
+    by_split: dict[str, list[tuple[str, int, str]]] = {s: [] for s in SPLITS}
+    excluded: dict[str, str] = {}
+    for object_id in ws.object_ids():
+        try:
+            source = resolve_source(ws, object_id, config.labels)
+            missing = [s for s in upstream_stages(source) if not ws.has_record(s, object_id)]
+            if missing:
+                raise ItemError(f"no {missing[0]} record yet")
+            record = ws.object_record(object_id)
+        except ItemError as exc:
+            excluded[object_id] = str(exc)
+            continue
+        by_split[record["split"]].append((object_id, len(record["views"]), _object_fingerprint(ws, object_id, source)))
+    shards = []
+    for split in SPLITS:
+        groups: list[list[tuple[str, int, str]]] = []
+        for obj in by_split[split]:
+            if groups and sum(n for _, n, _ in groups[-1]) + obj[1] <= config.shard_size:
+                groups[-1].append(obj)
+            else:
+                groups.append([obj])
+        for i, group in enumerate(groups):
+            fp = hashlib.sha1(json.dumps([__version__, table_hash, config.labels, [g[2] for g in group]]).encode()).hexdigest()
+            shards.append({"file": shard_name(split, i, len(groups)), "split": split,
+                           "objects": [g[0] for g in group], "rows": sum(g[1] for g in group), "fingerprint": fp})
+    return {"labels": config.labels, "shard_size": config.shard_size, "shards": shards}, excluded
+
+
+def _shard_is_current(path: Path, fingerprint: str) -> bool:
+    if not path.is_file():
+        return False
+    try:
+        meta = pq.read_schema(path).metadata or {}
+    except Exception:  # a foreign or damaged file is rewritten
+        return False
+    return meta.get(FINGERPRINT_KEY.encode(), b"").decode() == fingerprint
+
+
+def rasterize(ws: Workspace, config: RasterizeConfig = RasterizeConfig(), *, force: bool = False,
+              progress: bool = True) -> StageReport:
+    """Write all shards of the plan that are missing or stale; returns counts per object."""
+    start = time.perf_counter()
+    report = StageReport(stage="rasterize")
+    data_dir = ws.root / "shards" / "data"
+    plan, excluded = plan_shards(ws, config)
+    report.counts["waiting"] += len(excluded)
+    atomic_write_json(ws.root / "shards" / "plan.json", plan)
+    physics = PhysicsCache(ws.materials)
+    counts = {s: {"objects": 0, "rows": 0, "files": 0} for s in SPLITS}
+    bar = tqdm(total=sum(s["rows"] for s in plan["shards"]), desc="rasterize", unit="view",
+               disable=not progress, dynamic_ncols=True)
+    try:
+        for shard in plan["shards"]:
+            path = data_dir / shard["file"]
+            if not force and _shard_is_current(path, shard["fingerprint"]):
+                report.counts[SKIPPED] += len(shard["objects"])
+                written = pq.ParquetFile(path).metadata.num_rows
+                bar.update(shard["rows"])
+            else:
+                written = write_shard(path, _shard_rows(ws, shard, config, physics, report, bar),
+                                      row_group_size=config.row_group_size,
+                                      extra_metadata={FINGERPRINT_KEY: shard["fingerprint"]})
+            c = counts[shard["split"]]
+            c["files"] += 1
+            c["rows"] += written
+            c["objects"] += len(shard["objects"])
+    finally:
+        bar.close()
+    keep = {s["file"] for s in plan["shards"]}
+    for stale in shard_files(data_dir):
+        if stale.name not in keep:  # from an earlier plan (other shard count or split)
+            stale.unlink()
+    write_dataset_card(ws.root / "shards", counts={s: c for s, c in counts.items() if c["files"]},
+                       materials=[{"id": m.id, "name": m.name} for m in ws.materials], source=str(ws.root))
+    report.seconds = time.perf_counter() - start
+    ws.write_report("rasterize", {**report.as_dict(), "config": vars(config), "version": __version__,
+                                  "splits": counts, "excluded": excluded})
+    return report
+
+
+def _shard_rows(ws: Workspace, shard: dict[str, Any], config: RasterizeConfig, physics: PhysicsCache,
+                report: StageReport, bar: tqdm) -> Iterator[dict[str, Any]]:
+    for object_id in shard["objects"]:
+        try:
+            source = resolve_source(ws, object_id, config.labels)
+            rows = _object_rows(ws, object_id, source, physics)
+        except Exception as exc:  # this object is left out of the shard; the others go on
+            reason = describe_exception(exc)
+            ws.record_failure("rasterize", object_id, reason)
+            report.counts[FAILED] += 1
+            report.reasons[reason] += 1
+            continue
+        ws.clear_failure("rasterize", object_id)
+        report.counts[DONE] += 1
+        bar.update(len(rows))
+        yield from rows
+
+
+def shard_objects_done(ws: Workspace) -> set[str]:
+    """Objects whose shard exists with the planned fingerprint (for `physlabel status`)."""
+    plan_path = ws.root / "shards" / "plan.json"
+    if not plan_path.is_file():
+        return set()
+    plan = read_json(plan_path)
+    failed = set(ws.failures("rasterize"))
+    done: set[str] = set()
+    for shard in plan["shards"]:
+        if _shard_is_current(ws.root / "shards" / "data" / shard["file"], shard["fingerprint"]):
+            done.update(o for o in shard["objects"] if o not in failed)
+    return done

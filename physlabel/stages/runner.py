@@ -1,0 +1,138 @@
+"""The stage contract and the runner that every per-object stage shares.
+
+A stage is a small picklable object with a `name`, the `upstream` stage whose record it
+consumes, a `config()` dict, and `process(ws, object_id) -> record` — a pure per-object
+function that writes its own files (atomically) and returns the record. The runner does
+the rest: skipping finished objects, redoing stale ones (the upstream record changed),
+recording failures with their reason, progress, parallel workers and the stage report.
+The same `process` runs under other executors (a process pool here, Ray later).
+"""
+from __future__ import annotations
+
+import collections
+import logging
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Protocol
+
+from tqdm import tqdm
+
+from physlabel import __version__
+from physlabel.errors import ItemError
+from physlabel.workspace import Workspace
+
+log = logging.getLogger(__name__)
+
+DONE, SKIPPED, FAILED, WAITING = "done", "skipped", "failed", "waiting"
+
+
+class Stage(Protocol):
+    name: str
+    upstream: str
+
+    def config(self) -> dict[str, Any]: ...
+
+    def process(self, ws: Workspace, object_id: str) -> dict[str, Any]: ...
+
+
+@dataclass
+class StageReport:
+    stage: str
+    counts: collections.Counter = field(default_factory=collections.Counter)
+    reasons: collections.Counter = field(default_factory=collections.Counter)
+    seconds: float = 0.0
+
+    def summary(self) -> str:
+        c = self.counts
+        text = (f"{self.stage}: {c[DONE]} done, {c[SKIPPED]} already finished, {c[FAILED]} failed"
+                + (f", {c[WAITING]} waiting for upstream" if c[WAITING] else "")
+                + f" ({self.seconds:.1f} s)")
+        if self.reasons:
+            top = "; ".join(f"{n}x {r}" for r, n in self.reasons.most_common(3))
+            text += f"\n  failures: {top}"
+        return text
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"stage": self.stage, "counts": dict(self.counts), "seconds": round(self.seconds, 3),
+                "failure_reasons": dict(self.reasons.most_common(20))}
+
+
+def describe_exception(exc: BaseException) -> str:
+    """One-line reason for a record; unexpected errors keep their type for bug reports."""
+    if isinstance(exc, ItemError):
+        return str(exc)
+    if isinstance(exc, OSError) and exc.strerror:
+        return f"{exc.strerror}: {exc.filename}" if exc.filename else exc.strerror
+    return f"unexpected {type(exc).__name__}: {exc}".splitlines()[0][:300]
+
+
+def drive(name: str, items: list[Any], work: Callable[[Any], tuple[str, str | None]], *,
+          workers: int = 1, progress: bool = True) -> StageReport:
+    """Run `work(item) -> (status, reason)` over items, sequentially or in a process pool."""
+    report = StageReport(stage=name)
+    start = time.perf_counter()
+    bar = tqdm(total=len(items), desc=name, unit="obj", disable=not progress, dynamic_ncols=True)
+
+    def tally(status: str, reason: str | None) -> None:
+        report.counts[status] += 1
+        if reason and status == FAILED:
+            report.reasons[reason] += 1
+        bar.update(1)
+        bar.set_postfix(done=report.counts[DONE], failed=report.counts[FAILED], refresh=False)
+
+    try:
+        if workers <= 1 or len(items) <= 1:
+            for item in items:
+                tally(*work(item))
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                futures = [pool.submit(work, item) for item in items]
+                for future in as_completed(futures):
+                    tally(*future.result())
+    finally:
+        bar.close()
+        report.seconds = time.perf_counter() - start
+    return report
+
+
+@dataclass(frozen=True)
+class _ObjectWork:
+    """Picklable per-object job: decides skip / stale / run, and records the outcome."""
+
+    ws: Workspace
+    stage: Any
+    force: bool
+
+    def __call__(self, object_id: str) -> tuple[str, str | None]:
+        ws, stage = self.ws, self.stage
+        upstream_fp = ws.record_fingerprint(stage.upstream, object_id)
+        if upstream_fp is None:
+            return WAITING, None
+        current = ws.read_record(stage.name, object_id)
+        if current is not None and not self.force and current.get("upstream") == upstream_fp:
+            return SKIPPED, None
+        try:
+            record = stage.process(ws, object_id)
+        except Exception as exc:  # one bad object never stops the run
+            reason = describe_exception(exc)
+            if not isinstance(exc, ItemError):
+                log.debug("%s failed on %s:\n%s", stage.name, object_id, traceback.format_exc())
+            ws.remove_record(stage.name, object_id)
+            ws.record_failure(stage.name, object_id, reason)
+            return FAILED, reason
+        record = {"stage": stage.name, "version": __version__, "upstream": upstream_fp,
+                  "config": stage.config(), **record}
+        ws.write_record(stage.name, object_id, record)
+        return DONE, None
+
+
+def run_stage(ws: Workspace, stage: Stage, *, object_ids: Iterable[str] | None = None,
+              force: bool = False, workers: int = 1, progress: bool = True) -> StageReport:
+    """Run one per-object stage over the workspace (all ingested objects by default)."""
+    ids = list(object_ids) if object_ids is not None else ws.object_ids()
+    report = drive(stage.name, ids, _ObjectWork(ws, stage, force), workers=workers, progress=progress)
+    ws.write_report(stage.name, {**report.as_dict(), "config": stage.config(), "version": __version__,
+                                 "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    return report

@@ -1,0 +1,164 @@
+"""The workspace: one folder that every stage reads and writes.
+
+    WS/workspace.json             format version, source, ingest options
+    WS/materials.toml             the material table the workspace was built with
+    WS/objects/<id>/object.json   ingest record (views, cameras, mass, split, ground truth)
+    WS/objects/<id>/<stage>.json  a stage's record for the object: its completion marker,
+                                  written last, after the stage's files
+    WS/failures/<stage>/<id>.json why a stage failed on an object (cleared on success)
+    WS/reports/<stage>.json       the last run's configuration and counters
+    WS/shards/                    training shards (rasterize)
+
+Layout details: docs/workspace.md.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Any, Iterator
+
+from physlabel.errors import ItemError, UserError
+from physlabel.fsutil import atomic_write_json, atomic_write_text, read_json, safe_join
+from physlabel.material_table import MaterialTable, load_table, table_to_toml
+
+FORMAT_VERSION = 1
+STAGES = ("ingest", "segment", "query", "refine", "rasterize")
+_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$")
+
+
+def check_id(kind: str, value: str) -> str:
+    """Object ids and view names become file names: letters, digits, '.', '_', '-'."""
+    if not isinstance(value, str) or not _ID_RE.match(value) or ".." in value:
+        raise ItemError(f"{kind} {value!r} is not a valid name (letters, digits, '.', '_', '-')")
+    return value
+
+
+@dataclass(frozen=True)
+class Workspace:
+    root: Path
+
+    # --- opening -------------------------------------------------------------------------
+    @classmethod
+    def create(cls, root: str | Path, *, info: dict[str, Any], table: MaterialTable) -> "Workspace":
+        ws = cls(Path(root))
+        (ws.root / "objects").mkdir(parents=True, exist_ok=True)
+        if ws.info_path.exists():
+            old = read_json(ws.info_path)
+            if old.get("format") != FORMAT_VERSION:
+                raise UserError(f"{ws.root}: workspace format {old.get('format')} is not {FORMAT_VERSION}")
+        atomic_write_json(ws.info_path, {"format": FORMAT_VERSION, **info})
+        atomic_write_text(ws.root / "materials.toml", table_to_toml(table))
+        return ws
+
+    @classmethod
+    def open(cls, root: str | Path) -> "Workspace":
+        ws = cls(Path(root))
+        if not ws.info_path.is_file():
+            raise UserError(f"{root} is not a physlabel workspace (no workspace.json); run `physlabel ingest SRC {root}` first")
+        fmt = read_json(ws.info_path).get("format")
+        if fmt != FORMAT_VERSION:
+            raise UserError(f"{root}: workspace format {fmt} is not supported (expected {FORMAT_VERSION})")
+        return ws
+
+    @property
+    def info_path(self) -> Path:
+        return self.root / "workspace.json"
+
+    @cached_property
+    def info(self) -> dict[str, Any]:
+        return read_json(self.info_path)
+
+    @cached_property
+    def materials(self) -> MaterialTable:
+        return load_table(self.root / "materials.toml")
+
+    # --- objects -------------------------------------------------------------------------
+    def object_dir(self, object_id: str) -> Path:
+        return self.root / "objects" / check_id("object id", object_id)
+
+    def object_ids(self) -> list[str]:
+        """Ingested objects, sorted (the order every stage and the shard plan use)."""
+        base = self.root / "objects"
+        if not base.is_dir():
+            return []
+        return sorted(p.parent.name for p in base.glob("*/object.json"))
+
+    def object_record(self, object_id: str) -> dict[str, Any]:
+        return read_json(self.object_dir(object_id) / "object.json")
+
+    def object_file(self, object_id: str, relative: str) -> Path:
+        """A file named in a record, resolved inside the object's folder."""
+        return safe_join(self.object_dir(object_id), relative)
+
+    # --- stage records -------------------------------------------------------------------
+    def record_path(self, stage: str, object_id: str) -> Path:
+        name = "object.json" if stage == "ingest" else f"{stage}.json"
+        return self.object_dir(object_id) / name
+
+    def has_record(self, stage: str, object_id: str) -> bool:
+        return self.record_path(stage, object_id).is_file()
+
+    def read_record(self, stage: str, object_id: str) -> dict[str, Any] | None:
+        path = self.record_path(stage, object_id)
+        return read_json(path) if path.is_file() else None
+
+    def write_record(self, stage: str, object_id: str, record: dict[str, Any]) -> None:
+        atomic_write_json(self.record_path(stage, object_id), record)
+        self.clear_failure(stage, object_id)
+
+    def record_fingerprint(self, stage: str, object_id: str) -> str | None:
+        """Hash of a stage record's bytes; downstream records store it to detect staleness."""
+        path = self.record_path(stage, object_id)
+        if not path.is_file():
+            return None
+        return hashlib.sha1(path.read_bytes()).hexdigest()[:16]
+
+    def remove_record(self, stage: str, object_id: str) -> None:
+        self.record_path(stage, object_id).unlink(missing_ok=True)
+
+    # --- failures ------------------------------------------------------------------------
+    def failure_path(self, stage: str, object_id: str) -> Path:
+        try:
+            name = check_id("object id", object_id)
+        except ItemError:  # an invalid id still gets a failure record, under a safe name
+            name = "_invalid-" + hashlib.sha1(str(object_id).encode()).hexdigest()[:12]
+        return self.root / "failures" / stage / f"{name}.json"
+
+    def record_failure(self, stage: str, object_id: str, reason: str) -> None:
+        atomic_write_json(self.failure_path(stage, object_id), {"object_id": object_id, "stage": stage, "reason": reason})
+
+    def clear_failure(self, stage: str, object_id: str) -> None:
+        self.failure_path(stage, object_id).unlink(missing_ok=True)
+
+    def failures(self, stage: str) -> dict[str, str]:
+        folder = self.root / "failures" / stage
+        out = {}
+        for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+            try:
+                rec = read_json(path)
+                out[rec.get("object_id", path.stem)] = rec["reason"]
+            except (OSError, ValueError, KeyError):
+                out[path.stem] = "unreadable failure record"
+        return out
+
+    # --- reports -------------------------------------------------------------------------
+    def write_report(self, stage: str, report: dict[str, Any]) -> None:
+        atomic_write_json(self.root / "reports" / f"{stage}.json", report)
+
+    def read_report(self, stage: str) -> dict[str, Any] | None:
+        path = self.root / "reports" / f"{stage}.json"
+        return read_json(path) if path.is_file() else None
+
+    def iter_records(self, stage: str) -> Iterator[tuple[str, dict[str, Any]]]:
+        for object_id in self.object_ids():
+            record = self.read_record(stage, object_id)
+            if record is not None:
+                yield object_id, record
+
+
+def dumps_compact(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"))

@@ -1,0 +1,121 @@
+"""Small source trees for the tests, built from scratch (no downloads, no ../shared)."""
+from __future__ import annotations
+
+import gzip
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+H = W = 48
+K = [[50.0, 0.0, 24.0], [0.0, 50.0, 24.0], [0.0, 0.0, 1.0]]
+
+
+def part_map(view: int) -> np.ndarray:
+    """Two parts (ids 1 and 2) on a background; the split line moves with the view."""
+    parts = np.zeros((H, W), np.uint16)
+    parts[8:40, 8:40] = 1
+    parts[8:40, 24 + view % 3:40] = 2
+    return parts
+
+
+def view_rgba(parts: np.ndarray, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    colours = {0: (230, 230, 230), 1: (150, 100, 50), 2: (120, 120, 130)}
+    rgb = np.zeros((H, W, 3), np.uint8)
+    for pid, c in colours.items():
+        rgb[parts == pid] = c
+    rgb = np.clip(rgb.astype(int) + rng.integers(-5, 6, rgb.shape), 0, 255).astype(np.uint8)
+    alpha = np.where(parts > 0, 255, 0).astype(np.uint8)
+    return np.dstack([rgb, alpha])
+
+
+def write_png(path: Path, array: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if array.ndim == 3 and array.shape[2] == 4:
+        array = cv2.cvtColor(array, cv2.COLOR_RGBA2BGRA)
+    elif array.ndim == 3:
+        array = cv2.cvtColor(array, cv2.COLOR_RGB2BGR)
+    assert cv2.imwrite(str(path), array)
+
+
+def pose(view: int) -> list[list[float]]:
+    angle = view * 0.5
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    P = np.eye(4)
+    P[:3, :3] = R
+    P[:3, 3] = -R[:, 2] * 2.0
+    return P.tolist()
+
+
+GT_PARTS = {"1": {"material": "wood", "shore_scale": "D", "shore": 60.0, "name": "body"},
+            "2": {"material": "rubber", "shore_scale": "A", "shore": 50.0, "name": "grip"}}
+
+
+def folder_object(src: Path, object_id: str, views: int = 3, *, depth: bool = True, gt: bool = True,
+                  cameras: bool = True, meta: dict | None = None) -> Path:
+    root = src / object_id
+    cams = {}
+    for v in range(views):
+        name = f"{v:03d}"
+        parts = part_map(v)
+        write_png(root / f"{name}.png", view_rgba(parts, v))
+        if depth:
+            root.joinpath("depth").mkdir(parents=True, exist_ok=True)
+            np.save(root / "depth" / f"{name}.npy", np.where(parts > 0, 2.0, 0.0).astype(np.float32))
+        if gt:
+            write_png(root / "gt" / "parts" / f"{name}.png", parts)
+        cams[name] = {"K": K, "c2w": pose(v), "width": W, "height": H}
+    if cameras:
+        (root / "cameras.json").write_text(json.dumps({"views": cams}))
+    if gt:
+        (root / "gt" / "parts.json").write_text(json.dumps({"parts": GT_PARTS}))
+    (root / "meta.json").write_text(json.dumps(meta if meta is not None else {"mass_kg": 1.5}))
+    return root
+
+
+def abo_object(src: Path, item_id: str, views: int = 2, weight=None) -> Path:
+    root = src / item_id
+    cams = []
+    for v in range(views):
+        parts = part_map(v)
+        rgb = view_rgba(parts, v)[:, :, :3]
+        write_png(root / "render" / "0" / f"render_{v}.jpg", rgb)
+        write_png(root / "segmentation" / "0" / f"segmentation_{v}.jpg", np.where(parts > 0, 255, 0).astype(np.uint8))
+        abo_pose = np.asarray(pose(v))
+        abo_pose[:3, 1:3] *= -1  # ABO's axes: the ingest flips them back
+        cams.append({"K": sum(K, []), "pose": abo_pose.ravel().tolist()})
+    (root / "metadata.json").write_text(json.dumps({"views": cams}))
+    listings = src / "listings" / "metadata"
+    listings.mkdir(parents=True, exist_ok=True)
+    record = {"item_id": item_id, "domain_name": "amazon.com",
+              "item_name": [{"language_tag": "en_US", "value": "Test chair"}],
+              "item_weight": weight if weight is not None else
+              [{"normalized_value": {"unit": "pounds", "value": 2.5}, "unit": "pounds", "value": 2.5}]}
+    with gzip.open(listings / "listings_0.json.gz", "at", encoding="utf-8") as f:
+        f.write(json.dumps(record) + "\n")
+    return root
+
+
+def abo500_scene(src: Path, scene: str, views: int = 2, split: str = "train", mass: float = 3.2) -> Path:
+    root = src / "scenes" / scene
+    frames = []
+    for v in range(views):
+        parts = part_map(v)
+        write_png(root / "images" / f"frame_{v:05d}.png", view_rgba(parts, v))
+        gl = np.asarray(pose(v))
+        gl[:3, 1:3] *= -1
+        frames.append({"file_path": f"images/frame_{v:05d}.png", "transform_matrix": gl.tolist()})
+    (root / "transforms.json").write_text(json.dumps({"fl_x": 50.0, "fl_y": 50.0, "cx": 24.0, "cy": 24.0,
+                                                      "w": W, "h": H, "frames": frames}))
+    splits_path = src / "splits.json"
+    splits = json.loads(splits_path.read_text()) if splits_path.exists() else {"train": [], "val": [], "test": []}
+    splits[split].append(scene)
+    splits_path.write_text(json.dumps(splits))
+    weights_path = src / "filtered_product_weights.json"
+    weights = json.loads(weights_path.read_text()) if weights_path.exists() else {}
+    weights[scene.split("_")[0]] = mass
+    weights_path.write_text(json.dumps(weights))
+    return root
