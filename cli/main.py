@@ -33,7 +33,32 @@ COMMANDS = [
 ]
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _OneLineError(click.ClickException):
+    """A user error or an environment failure: one line on stderr, no traceback."""
+
+    def __init__(self, message: str, exit_code: int):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+    def show(self, file=None) -> None:
+        click.echo(f"physlabel: error: {self.format_message()}", err=True)
+
+
+class _Group(click.Group):
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except UserError as exc:
+            raise _OneLineError(str(exc), 2) from None
+        except OSError as exc:
+            # Disk full, read-only workspace, permission denied: finished work stays intact.
+            where = f" ({exc.filename})" if exc.filename else ""
+            raise _OneLineError(f"{exc.strerror or exc}{where}", 1) from None
+        except KeyboardInterrupt:
+            raise _OneLineError("interrupted; finished objects are kept, rerun to resume", 130) from None
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="physlabel")
 @click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
 def cli(verbose: int) -> None:
@@ -64,24 +89,7 @@ _register()
 
 
 def main(argv: list[str] | None = None) -> None:
-    try:
-        cli.main(args=argv, prog_name="physlabel", standalone_mode=False)
-    except UserError as exc:
-        click.echo(f"physlabel: error: {exc}", err=True)
-        sys.exit(2)
-    except click.exceptions.Abort:
-        click.echo("physlabel: aborted", err=True)
-        sys.exit(130)
-    except click.ClickException as exc:
-        exc.show()
-        sys.exit(exc.exit_code)
-    except KeyboardInterrupt:
-        click.echo("physlabel: interrupted; finished objects are kept, rerun to resume", err=True)
-        sys.exit(130)
-    except OSError as exc:
-        # Disk full, read-only workspace, permission denied: one line, finished work stays.
-        click.echo(f"physlabel: error: {exc.strerror or exc} ({exc.filename or ''})".rstrip(" ()"), err=True)
-        sys.exit(1)
+    cli.main(args=argv, prog_name="physlabel")
 
 
 if __name__ == "__main__":

@@ -215,7 +215,7 @@ def _check_physical(r: dict[str, ValueRange], here: str) -> None:
         raise UserError(f"{here}, density: must be > 0 kg/m^3")
     if r["youngs_modulus"].min <= 0:
         raise UserError(f"{here}, youngs_modulus: must be > 0 Pa")
-    if not -1 < r["poisson"].min and r["poisson"].max < 0.5:
+    if not (-1 < r["poisson"].min and r["poisson"].max < 0.5):
         raise UserError(f"{here}, poisson: must lie in (-1, 0.5)")
     if r["friction"].min < 0 or r["friction"].max > 5:
         raise UserError(f"{here}, friction: must lie in [0, 5]")

@@ -129,8 +129,10 @@ def write_shard(path: str | Path, rows: Iterable[dict[str, Any]], *, row_group_s
         schema = schema.with_metadata({**schema.metadata, **{k.encode(): v.encode() for k, v in extra_metadata.items()}})
     count = 0
     with atomic_path(path) as tmp:
-        # Media bytes are already compressed (PNG/JPEG); zstd still shrinks the lists well.
-        with pq.ParquetWriter(tmp, schema, compression="zstd", use_dictionary=False) as writer:
+        # Media bytes are already compressed (PNG/JPEG): storing them as they are is faster
+        # and is the Hugging Face convention; zstd still shrinks the palette lists.
+        compression = {name: "none" if hf == {"_type": "Image"} else "zstd" for name, _, hf in SCHEMA_FIELDS}
+        with pq.ParquetWriter(tmp, schema, compression=compression, use_dictionary=False) as writer:
             batch: list[dict[str, Any]] = []
             for row in rows:
                 batch.append(row)

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from physlabel import __version__
 from physlabel.errors import ItemError, UserError
-from physlabel.fsutil import atomic_write_json, read_json
+from physlabel.fsutil import atomic_write_json, clean_stale_temps, read_json
 from physlabel.labels import LABEL_SOURCES, PartLabel, part_labels, resolve_source, upstream_stages, view_part_map
 from physlabel.material_table import MaterialTable
 from physlabel.physics import part_physics
@@ -158,6 +158,8 @@ def rasterize(ws: Workspace, config: RasterizeConfig = RasterizeConfig(), *, for
     report = StageReport(stage="rasterize")
     data_dir = ws.root / "shards" / "data"
     plan, excluded = plan_shards(ws, config)
+    if data_dir.is_dir():
+        clean_stale_temps(data_dir)  # left by a killed run; never a finished shard
     report.counts["waiting"] += len(excluded)
     atomic_write_json(ws.root / "shards" / "plan.json", plan)
     physics = PhysicsCache(ws.materials)

@@ -1,0 +1,95 @@
+"""Rasterize + write throughput for 512x512 views on one core, and peak memory vs views.
+
+    python benchmarks/bench_rasterize.py [--views 200 400 800]
+
+Builds a workspace of synthetic 512x512 objects (4 views, 5 parts each, ground-truth
+labels) in a temporary folder, then times `rasterize` alone in a fresh process per size
+and reports views/s and peak RSS. Peak memory should not grow with the number of views.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+SIZE = 512
+
+
+def build_source(src: Path, objects: int) -> None:
+    rng = np.random.default_rng(0)
+    parts_json = {"parts": {str(i): {"material": m, "shore_scale": "D", "shore": 50.0}
+                            for i, m in enumerate(["wood", "steel", "plastic", "glass", "paper"], 1)}}
+    for o in range(objects):
+        root = src / f"obj{o:05d}"
+        (root / "gt" / "parts").mkdir(parents=True, exist_ok=True)
+        (root / "masks").mkdir(parents=True, exist_ok=True)
+        for v in range(4):
+            parts = np.zeros((SIZE, SIZE), np.uint8)
+            for i in range(1, 6):
+                y0, x0 = rng.integers(0, SIZE - 200, 2)
+                parts[y0:y0 + 200, x0:x0 + 200] = i
+            # A product-render-like JPEG (ABO renders are 512x512 JPEGs): shaded parts on white.
+            shade = np.linspace(0.7, 1.0, SIZE)[None, :, None]
+            colours = rng.integers(40, 220, (6, 3))
+            colours[0] = 245
+            rgb = (colours[parts] * shade + rng.normal(0, 4, (SIZE, SIZE, 3))).clip(0, 255).astype(np.uint8)
+            cv2.imwrite(str(root / f"{v:03d}.jpg"), rgb, [cv2.IMWRITE_JPEG_QUALITY, 90])
+            cv2.imwrite(str(root / "masks" / f"{v:03d}.png"), np.where(parts > 0, 255, 0).astype(np.uint8))
+            cv2.imwrite(str(root / "gt" / "parts" / f"{v:03d}.png"), parts)
+        (root / "gt" / "parts.json").write_text(json.dumps(parts_json))
+
+
+def child(ws: str) -> None:
+    import time
+
+    os.environ["OMP_NUM_THREADS"] = "1"
+    from physlabel.stages.rasterize import RasterizeConfig, rasterize
+    from physlabel.workspace import Workspace
+
+    t0 = time.perf_counter()
+    report = rasterize(Workspace.open(ws), RasterizeConfig(labels="gt", shard_size=500), force=True, progress=False)
+    seconds = time.perf_counter() - t0
+    views = sum(1 for _ in Path(ws, "objects").glob("*/views/*.gt_parts.png"))
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"views": views, "seconds": seconds, "views_per_s": views / seconds, "peak_rss_mb": peak_mb,
+                      "done": report.counts["done"]}))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--views", type=int, nargs="+", default=[200, 400, 800])
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        return child(args.child)
+    from physlabel.ingest import ingest
+
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in args.views:
+            src, ws = Path(tmp, f"src{n}"), Path(tmp, f"ws{n}")
+            build_source(src, n // 4)
+            ingest(src, ws, progress=False)
+            # taskset pins the child to one core (the figure the issue asks for)
+            pin = ["taskset", "-c", "0"] if os.path.exists("/usr/bin/taskset") else []
+            out = subprocess.run(pin + [sys.executable, __file__, "--child", str(ws)], capture_output=True, text=True, check=True)
+            results.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    print(f"{'views':>6} {'seconds':>8} {'views/s':>8} {'peak RSS MB':>12}")
+    for r in results:
+        print(f"{r['views']:>6} {r['seconds']:>8.2f} {r['views_per_s']:>8.1f} {r['peak_rss_mb']:>12.1f}")
+    base = results[0]
+    for r in results[1:]:
+        print(f"peak memory ratio {r['views']}/{base['views']} views: {r['peak_rss_mb'] / base['peak_rss_mb']:.3f}")
+    print(f"target: >= 100 views/s on one core -> {'met' if min(r['views_per_s'] for r in results) >= 100 else 'NOT met'}")
+
+
+if __name__ == "__main__":
+    main()

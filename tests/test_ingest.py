@@ -1,0 +1,135 @@
+import json
+
+import numpy as np
+import pytest
+
+import factories as f
+from physlabel.ingest import ingest
+from physlabel.ingest.abo import weight_to_kg
+from physlabel.workspace import Workspace
+
+
+def _ingest(src, ws, **kw):
+    return ingest(src, ws, progress=False, **kw), Workspace.open(ws)
+
+
+def test_folder_with_cameras_depth_and_ground_truth(tmp_path):
+    f.folder_object(tmp_path / "src", "mug1", views=3, meta={"mass_kg": 0.4, "split": "test"})
+    report, ws = _ingest(tmp_path / "src", tmp_path / "ws")
+    assert report.counts["done"] == 1
+    rec = ws.object_record("mug1")
+    assert rec["split"] == "test" and rec["split_from"] == "source" and rec["mass_kg"] == 0.4
+    assert [v["name"] for v in rec["views"]] == ["000", "001", "002"]
+    v = rec["views"][1]
+    assert np.allclose(v["K"], f.K) and np.allclose(v["c2w"], f.pose(1))
+    depth = np.load(ws.object_file("mug1", v["depth"]))
+    assert depth.shape == (f.H, f.W) and np.allclose(depth[f.part_map(1) > 0], 2.0)
+    # the original PNG bytes are reused, alpha became the mask
+    assert ws.object_file("mug1", v["image"]).read_bytes() == (tmp_path / "src/mug1/001.png").read_bytes()
+    assert v["mask"] and rec["gt"]["parts"]["2"]["material"] == "rubber"
+
+
+def test_views_option_picks_evenly(tmp_path):
+    f.folder_object(tmp_path / "src", "a", views=5)
+    _, ws = _ingest(tmp_path / "src", tmp_path / "ws", views=3)
+    assert [v["name"] for v in ws.object_record("a")["views"]] == ["000", "002", "004"]
+
+
+def test_abo_with_listing_mass_and_pose_flip(tmp_path):
+    f.abo_object(tmp_path / "src", "B073P5PZ5P", views=2)
+    f.abo_object(tmp_path / "src", "B0OUNCES", views=2, weight=[{"unit": "ounces", "value": 16}])
+    (tmp_path / "src" / "train_test_split.csv").write_text("B073P5PZ5P,TEST,1,0\n")
+    report, ws = _ingest(tmp_path / "src", tmp_path / "ws")
+    assert ws.info["layout"] == "abo" and report.counts["done"] == 2
+    rec = ws.object_record("B073P5PZ5P")
+    assert rec["mass_kg"] == pytest.approx(2.5 * 0.45359237)
+    assert ws.object_record("B0OUNCES")["mass_kg"] == pytest.approx(0.45359237)
+    assert rec["split"] == "test"
+    view = rec["views"][1]
+    assert view["name"] == "0_1" and np.allclose(view["c2w"], f.pose(1))
+    assert view["mask"] is not None
+
+
+@pytest.mark.parametrize("weight,kg", [
+    ([{"normalized_value": {"unit": "pounds", "value": 2.5}, "unit": "pounds", "value": 2.5}], 1.133980925),
+    ([{"unit": "grams", "value": 500}], 0.5),
+    ([{"unit": "kilograms", "value": 3}], 3.0),
+    ([{"unit": "furlongs", "value": 3}], None),
+    (None, None),
+])
+def test_weight_units(weight, kg):
+    assert weight_to_kg(weight) == (pytest.approx(kg) if kg else None)
+
+
+def test_abo500_scene(tmp_path):
+    f.abo500_scene(tmp_path / "src", "B07B4DBBVX_ATVPDKIKX0DER", split="val", mass=3.25)
+    report, ws = _ingest(tmp_path / "src", tmp_path / "ws")
+    assert ws.info["layout"] == "abo500"
+    rec = ws.object_record("B07B4DBBVX_ATVPDKIKX0DER")
+    assert rec["split"] == "validation" and rec["mass_kg"] == 3.25
+    assert np.allclose(rec["views"][0]["c2w"], f.pose(0)) and np.allclose(rec["views"][0]["K"], f.K)
+
+
+def test_bad_items_are_recorded_and_the_rest_goes_on(tmp_path):
+    src = tmp_path / "src"
+    f.folder_object(src, "good")
+    f.folder_object(src, "truncated", views=2)
+    data = (src / "truncated" / "000.png").read_bytes()
+    (src / "truncated" / "000.png").write_bytes(data[: len(data) // 2])
+    (src / "truncated" / "001.png").write_bytes(b"")
+    f.folder_object(src, "badcam", views=2)
+    cams = json.loads((src / "badcam" / "cameras.json").read_text())
+    cams["views"]["000"]["width"] = 99
+    cams["views"]["001"]["file"] = "../good/000.png"
+    (src / "badcam" / "cameras.json").write_text(json.dumps(cams))
+    f.folder_object(src, "missing", views=2)
+    cams = json.loads((src / "missing" / "cameras.json").read_text())
+    cams["views"]["007"] = cams["views"]["000"]
+    (src / "missing" / "cameras.json").write_text(json.dumps(cams))
+    report, ws = _ingest(src, tmp_path / "ws")
+    assert ws.object_ids() == ["good", "missing"]
+    failures = ws.failures("ingest")
+    assert "truncated" in failures["truncated"] or "empty" in failures["truncated"]
+    assert "escapes" in failures["badcam"]
+    missing = ws.object_record("missing")["failed_views"]
+    assert missing == [{"view": "007", "reason": "missing view: cameras.json names 007 but no image exists"}]
+    # rerun: finished objects are skipped, failed ones tried again
+    again = ingest(src, tmp_path / "ws", progress=False)
+    assert again.counts["skipped"] == 2 and again.counts["failed"] == 2
+
+
+def test_inconsistent_camera_size_fails_that_view(tmp_path):
+    src = tmp_path / "src"
+    f.folder_object(src, "cam", views=2)
+    cams = json.loads((src / "cam" / "cameras.json").read_text())
+    cams["views"]["000"]["width"] = 99
+    (src / "cam" / "cameras.json").write_text(json.dumps(cams))
+    _, ws = _ingest(src, tmp_path / "ws")
+    failed = ws.object_record("cam")["failed_views"]
+    assert failed[0]["view"] == "000" and "inconsistent cameras" in failed[0]["reason"]
+
+
+def test_abo500_path_escape_is_refused(tmp_path):
+    root = f.abo500_scene(tmp_path / "src", "X1_ATV")
+    tf = json.loads((root / "transforms.json").read_text())
+    tf["frames"][0]["file_path"] = "../../../../etc/passwd"
+    tf["frames"][1]["file_path"] = "/etc/passwd"
+    (root / "transforms.json").write_text(json.dumps(tf))
+    _, ws = _ingest(tmp_path / "src", tmp_path / "ws")
+    assert "X1_ATV" in ws.failures("ingest")
+    assert "escapes" in ws.failures("ingest")["X1_ATV"] or "absolute" in ws.failures("ingest")["X1_ATV"]
+
+
+def test_hash_split_is_deterministic_and_spread(tmp_path):
+    from physlabel.ingest.common import hash_split
+    splits = [hash_split(f"obj{i}") for i in range(2000)]
+    assert splits == [hash_split(f"obj{i}") for i in range(2000)]
+    assert 0.75 < splits.count("train") / 2000 < 0.85 and splits.count("test") > 100
+
+
+def test_cli_errors_are_one_line(cli_run, tmp_path):
+    result = cli_run("ingest", tmp_path / "nope", tmp_path / "ws", ok=False)
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert result.output.strip().count("\n") == 0 and "is not a folder" in result.output
+    result = cli_run("status", tmp_path / "nowhere", ok=False)
+    assert result.exit_code == 2 and "not a physlabel workspace" in result.output

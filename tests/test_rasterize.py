@@ -1,0 +1,158 @@
+import json
+import math
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+import factories as f
+from physlabel.ingest import ingest
+from physlabel.physics import part_physics
+from physlabel.shards import decode_row, iter_rows, shard_files
+from physlabel.stages.rasterize import RasterizeConfig, rasterize
+from physlabel.workspace import Workspace
+
+
+def _workspace(tmp_path, n=3, views=3):
+    for i in range(n):
+        f.folder_object(tmp_path / "src", f"obj{i:02d}", views=views)
+    ingest(tmp_path / "src", tmp_path / "ws", progress=False)
+    return Workspace.open(tmp_path / "ws")
+
+
+def _rows(ws):
+    return list(iter_rows(shard_files(ws.root / "shards" / "data")))
+
+
+def test_raw_labels_painted_with_physics(tmp_path):
+    ws = _workspace(tmp_path, n=2)
+    for o in ws.object_ids():
+        f.label_records(ws, o, {1: "rubber", 2: None}, shore=(50, 70, "A"))
+    report = rasterize(ws, progress=False)
+    assert report.counts["done"] == 2
+    rows = _rows(ws)
+    assert len(rows) == 6
+    expected = part_physics(ws.materials["rubber"], 60, "A")
+    for row in rows:
+        maps = decode_row(row)
+        truth = f.part_map(int(row["view"]))
+        only1 = truth == 1
+        assert np.allclose(maps["friction"][only1], expected.friction)
+        assert np.allclose(maps["youngs_modulus"][only1], expected.youngs_modulus, rtol=1e-6)
+        assert np.allclose(maps["shore"][only1], 60.0) and np.allclose(maps["bulk_modulus"][only1], expected.bulk_modulus, rtol=1e-6)
+        # the low-confidence part is invalid (NaN), never zero; background is not foreground
+        assert np.isnan(maps["density"][truth == 2]).all()
+        assert not maps["mask"][truth == 0].any() and maps["mask"][truth > 0].all()
+        assert (maps["material_id"][only1] == ws.materials["rubber"].id).all()
+        assert row["mass_kg"] == 1.5 and len(row["K"]) == 9 and len(row["c2w"]) == 16
+
+
+def test_shards_load_in_datasets_with_images_and_arrays(tmp_path):
+    datasets = pytest.importorskip("datasets")
+    ws = _workspace(tmp_path, n=4)
+    rasterize(ws, RasterizeConfig(labels="gt"), progress=False)
+    ds = datasets.load_dataset("parquet", data_dir=str(ws.root / "shards" / "data"))
+    total = sum(len(ds[s]) for s in ds)
+    assert total == 12
+    split = next(iter(ds))
+    row = ds[split][0]
+    assert row["image"].size == (f.W, f.H)  # decoded as an image
+    maps = decode_row(row)
+    wood = part_physics(ws.materials["wood"], 60, "D")
+    truth = f.part_map(int(row["view"]))
+    assert np.allclose(maps["density"][truth == 1], wood.density)
+    assert maps["image"].shape == (f.H, f.W, 3)
+
+
+def test_splits_are_disjoint_and_shards_bounded(tmp_path):
+    ws = _workspace(tmp_path, n=12, views=2)
+    rasterize(ws, RasterizeConfig(labels="gt", shard_size=5), progress=False)
+    files = shard_files(ws.root / "shards" / "data")
+    seen = {}
+    for path in files:
+        table = pq.read_table(path, columns=["object_id", "split"])
+        assert table.num_rows <= 5
+        split = path.name.split("-")[0]
+        assert set(table.column("split").to_pylist()) == {split}
+        for o in table.column("object_id").to_pylist():
+            assert seen.setdefault(o, split) == split
+        n_of = int(path.stem.split("-of-")[1])
+        assert n_of == len([p for p in files if p.name.startswith(split + "-")])
+    card = (ws.root / "shards" / "README.md").read_text()
+    assert "label_index" in card and json.loads((ws.root / "shards" / "dataset_info.json").read_text())["splits"]
+
+
+def test_rerun_skips_and_stale_inputs_are_rewritten(tmp_path):
+    ws = _workspace(tmp_path, n=2)
+    for o in ws.object_ids():
+        f.label_records(ws, o, {1: "wood", 2: "steel"})
+    rasterize(ws, progress=False)
+    again = rasterize(ws, progress=False)
+    assert again.counts["skipped"] == 2 and again.counts["done"] == 0
+    f.label_records(ws, "obj00", {1: "glass", 2: "steel"})
+    third = rasterize(ws, progress=False)
+    assert third.counts["done"] >= 1
+    glass = [r for r in _rows(ws) if r["object_id"] == "obj00"]
+    assert all("glass" in r["material"] for r in glass)
+
+
+def _shard_content(ws):
+    # NaN marks invalid entries; repr() makes them comparable
+    return [repr((r["object_id"], r["view"], r["material"], r["friction"], r["youngs_modulus"], r["label_index"]["bytes"],
+                  r["image"]["bytes"])) for r in _rows(ws)]
+
+
+def test_killed_rasterize_resumes_to_identical_shards(tmp_path):
+    ws = _workspace(tmp_path, n=30, views=2)
+    reference = tmp_path / "reference"
+    shutil.copytree(ws.root, reference)
+    rasterize(Workspace.open(reference), RasterizeConfig(labels="gt", shard_size=1), progress=False)
+    cmd = [sys.executable, "-m", "physlabel.cli.main", "rasterize", str(ws.root), "--labels", "gt",
+           "--shard-size", "1", "-q"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    data = ws.root / "shards" / "data"
+    deadline = time.time() + 60
+    while time.time() < deadline and proc.poll() is None:
+        if data.is_dir() and len(list(data.glob("*.parquet"))) >= 3:
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.002)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "rasterize finished before it could be killed"
+    partial = len(list(data.glob("*.parquet")))
+    assert 3 <= partial < 30
+    # every file a killed run left under a final name is a complete Parquet file
+    for path in data.glob("*.parquet"):
+        pq.read_metadata(path)
+    report = rasterize(ws, RasterizeConfig(labels="gt", shard_size=1), progress=False)
+    assert report.counts["skipped"] >= partial - 1
+    assert _shard_content(ws) == _shard_content(Workspace.open(reference))
+
+
+def test_status_reports_rasterized_objects(tmp_path, cli_run):
+    ws = _workspace(tmp_path, n=2)
+    cli_run("rasterize", ws.root, "--labels", "gt", "-q")
+    out = json.loads(cli_run("status", ws.root, "--json").output)
+    assert out["stages"]["rasterize"]["done"] == 2 and out["stages"]["ingest"]["done"] == 2
+    assert out["stages"]["query"]["pending"] == 2
+
+
+def test_score_maps_against_ground_truth(tmp_path, cli_run):
+    ws = _workspace(tmp_path, n=2)
+    for o in ws.object_ids():
+        f.label_records(ws, o, {1: "wood", 2: "wood"}, shore=(60, 60, "D"))  # part 2 is really rubber
+    rasterize(ws, progress=False)
+    out = json.loads(cli_run("score", ws.root, "--json").output)
+    assert out["materials"]["raw"]["accuracy"] == pytest.approx(0.5)
+    maps = out["maps"]
+    assert maps["coverage"] == pytest.approx(1.0)
+    rubber, wood = ws.materials["rubber"], ws.materials["wood"]
+    frac_rubber = sum((f.part_map(v) == 2).sum() for v in range(3)) / sum((f.part_map(v) > 0).sum() for v in range(3))
+    expected = frac_rubber * abs(wood.density.typ - rubber.density.typ)
+    assert maps["properties"]["density"]["ADE"] == pytest.approx(expected, rel=1e-6)
+    assert out["segmentation"]["mean_best_iou"] == pytest.approx(1.0)
