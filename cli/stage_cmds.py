@@ -35,3 +35,30 @@ def rasterize(ws, labels, shard_size, force, quiet):
                           force=force, progress=not quiet)
     print_report(report)
     click.echo(f"shards: {Workspace.open(ws).root / 'shards' / 'data'}")
+
+
+PIPELINE = ("segment", "query", "refine", "rasterize")
+
+
+@click.command("run")
+@click.argument("ws", type=click.Path(file_okay=False))
+@force_option
+@quiet_option
+@click.pass_context
+def run(ctx, ws, force, quiet):
+    """Run segment, query, refine and rasterize in order, each with its default options.
+
+    Each stage skips what is finished, so `run` also resumes an interrupted pipeline.
+    For non-default options run the stages one by one.
+    """
+    from physlabel.errors import UserError
+
+    group = ctx.parent.command
+    missing = [name for name in PIPELINE if group.get_command(ctx, name) is None]
+    if missing:
+        raise UserError(f"this build has no {', '.join(missing)} stage; run the available stages one by one")
+    Workspace.open(ws)
+    for name in PIPELINE:
+        command = group.get_command(ctx, name)
+        args = [ws] + (["--force"] if force else []) + (["-q"] if quiet else [])
+        command.main(args=args, prog_name=f"physlabel {name}", standalone_mode=False)
