@@ -21,6 +21,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from physlabel.fsutil import atomic_path
+from physlabel.imageio import write_label_png
 
 SPLITS = ("train", "validation", "test")
 # Float properties per palette entry, with their unit (written to the dataset card).
@@ -84,15 +85,6 @@ class PaletteEntry:
     values: dict[str, float] | None = None  # PROPERTIES -> value; None = invalid
 
 
-def encode_index_png(index: np.ndarray) -> bytes:
-    """Lossless PNG of palette indices (uint8, or uint16 above 255 entries)."""
-    dtype = np.uint8 if int(index.max(initial=0)) < 256 else np.uint16
-    ok, buf = cv2.imencode(".png", index.astype(dtype), [cv2.IMWRITE_PNG_COMPRESSION, 1])
-    if not ok:
-        raise ValueError("PNG encoding of the label index failed")
-    return buf.tobytes()
-
-
 def make_row(*, object_id: str, view: str, split: str, image_bytes: bytes, image_name: str,
              index: np.ndarray, palette: Sequence[PaletteEntry], K: np.ndarray | None = None,
              c2w: np.ndarray | None = None, mass_kg: float | None = None) -> dict[str, Any]:
@@ -103,7 +95,7 @@ def make_row(*, object_id: str, view: str, split: str, image_bytes: bytes, image
     row: dict[str, Any] = {
         "image": {"bytes": image_bytes, "path": image_name},
         "object_id": object_id, "view": view, "split": split, "width": w, "height": h,
-        "label_index": {"bytes": encode_index_png(index), "path": f"{object_id}/{view}_index.png"},
+        "label_index": {"bytes": write_label_png(index), "path": f"{object_id}/{view}_index.png"},
         "part_id": [e.part_id for e in palette],
         "material_id": [e.material_id for e in palette],
         "material": [e.material for e in palette],

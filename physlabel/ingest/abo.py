@@ -8,11 +8,9 @@ import logging
 import re
 from pathlib import Path
 
-import numpy as np
-
 from physlabel.errors import ItemError
 from physlabel.fsutil import safe_join
-from physlabel.ingest.common import SourceObject, SourceView
+from physlabel.ingest.common import SourceObject, SourceView, flip_yz_axes
 
 log = logging.getLogger(__name__)
 
@@ -57,13 +55,6 @@ def read_listing_masses(listings_dir: Path) -> dict[str, float]:
                 if kg is not None and rec.get("item_id"):
                     masses.setdefault(rec["item_id"], kg)
     return masses
-
-
-def abo_pose_to_opencv(pose) -> list[list[float]]:
-    """ABO poses use camera y up / z backward; OpenCV needs y down / z forward."""
-    P = np.asarray(pose, dtype=np.float64).reshape(4, 4).copy()
-    P[:3, 1:3] *= -1
-    return P.tolist()
 
 
 class AboLayout:
@@ -117,7 +108,7 @@ class AboLayout:
                     continue
                 cam = cams[v]
                 try:
-                    K, pose = cam["K"], abo_pose_to_opencv(cam["pose"])
+                    K, pose = cam["K"], flip_yz_axes(cam["pose"])
                 except (KeyError, ValueError, TypeError):
                     errors.append({"view": name, "reason": f"inconsistent cameras: view {v} lacks a valid K or pose"})
                     continue

@@ -4,20 +4,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
-
 from physlabel.errors import ItemError
 from physlabel.fsutil import safe_join
-from physlabel.ingest.common import SourceObject, SourceView
+from physlabel.ingest.common import SourceObject, SourceView, flip_yz_axes
 
 _SPLIT_NAMES = {"train": "train", "val": "validation", "validation": "validation", "test": "test"}
-
-
-def opengl_to_opencv(c2w) -> list[list[float]]:
-    """nerfstudio camera-to-world (OpenGL: y up, z backward) to OpenCV axes."""
-    P = np.asarray(c2w, dtype=np.float64).reshape(4, 4).copy()
-    P[:3, 1:3] *= -1
-    return P.tolist()
 
 
 class Abo500Layout:
@@ -70,7 +61,7 @@ class Abo500Layout:
             try:
                 fx, fy = frame.get("fl_x", tf["fl_x"]), frame.get("fl_y", tf["fl_y"])
                 cx, cy = frame.get("cx", tf["cx"]), frame.get("cy", tf["cy"])
-                c2w = opengl_to_opencv(frame["transform_matrix"])
+                c2w = flip_yz_axes(frame["transform_matrix"])
             except (KeyError, ValueError, TypeError):
                 errors.append({"view": name, "reason": f"inconsistent cameras: frame {i} lacks intrinsics or transform_matrix"})
                 continue

@@ -52,6 +52,13 @@ def hash_split(object_id: str, fractions: tuple[float, float, float] = SPLIT_FRA
     return "validation" if u < fractions[0] + fractions[1] else "test"
 
 
+def flip_yz_axes(pose) -> list[list[float]]:
+    """Camera-to-world with y up / z backward (OpenGL, ABO) to OpenCV's y down / z forward."""
+    P = np.asarray(pose, dtype=np.float64).reshape(4, 4).copy()
+    P[:3, 1:3] *= -1
+    return P.tolist()
+
+
 def pick_evenly(items: list[Any], n: int | None) -> list[Any]:
     """n items spread evenly over the list (first and last included)."""
     if not n or n >= len(items):
