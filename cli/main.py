@@ -18,9 +18,9 @@ from physlabel.errors import UserError
 COMMANDS = [
     ("synth_cmd", "synth"),
     ("ingest_cmd", "ingest"),
-    ("stage_cmds", "segment"),
-    ("stage_cmds", "query"),
-    ("stage_cmds", "refine"),
+    ("segment_cmd", "segment"),
+    ("query_cmd", "query"),
+    ("refine_cmd", "refine"),
     ("stage_cmds", "rasterize"),
     ("stage_cmds", "run"),
     ("status_cmd", "status"),

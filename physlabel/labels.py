@@ -6,6 +6,7 @@ Record formats: docs/workspace.md.
 """
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass
 from typing import Any
 
@@ -98,3 +99,19 @@ def view_part_map(ws: Workspace, object_id: str, view: dict[str, Any], source: s
         raise ItemError(f"view {view['name']}: part map size differs from the image")
     fg = load_mask(ws.object_file(object_id, entry["foreground"]), size) if entry.get("foreground") else parts > 0
     return fg | (parts > 0), parts
+
+
+def majority_gt_material(gt: np.ndarray, pred: np.ndarray, gt_material: dict[int, str]) -> dict[int, str]:
+    """Per predicted part, the ground-truth material covering most of its pixels."""
+    n_pred = int(pred.max(initial=0)) + 1
+    joint = np.bincount(gt.ravel().astype(np.int64) * n_pred + pred.ravel().astype(np.int64),
+                        minlength=(int(gt.max(initial=0)) + 1) * n_pred).reshape(-1, n_pred)
+    out = {}
+    for p in np.flatnonzero(joint[1:].sum(axis=0)[1:]) + 1:
+        votes: collections.Counter = collections.Counter()
+        for g in np.flatnonzero(joint[1:, p]) + 1:
+            if int(g) in gt_material:
+                votes[gt_material[int(g)]] += int(joint[g, p])
+        if votes:
+            out[int(p)] = votes.most_common(1)[0][0]
+    return out

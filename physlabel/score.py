@@ -12,7 +12,7 @@ import numpy as np
 
 from physlabel.errors import ItemError, UserError
 from physlabel.imageio import read_label_png
-from physlabel.labels import ACCEPTED, part_labels, view_part_map
+from physlabel.labels import majority_gt_material, part_labels, view_part_map
 from physlabel.metrics import MetricAccumulator
 from physlabel.shards import PROPERTIES, decode_row, iter_rows, shard_files
 from physlabel.stages.rasterize import PhysicsCache, paint_view
@@ -71,22 +71,6 @@ def score_segmentation(ws: Workspace) -> dict[str, Any] | None:
             "aggregation": "mean over ground-truth parts of all views"}
 
 
-def _majority_gt_material(gt: np.ndarray, pred: np.ndarray, gt_material: dict[int, str]) -> dict[int, str]:
-    """Per predicted part, the ground-truth material covering most of its pixels."""
-    out = {}
-    for p in np.unique(pred):
-        if p <= 0:
-            continue
-        ids, counts = np.unique(gt[pred == p], return_counts=True)
-        votes: collections.Counter = collections.Counter()
-        for g, c in zip(ids.tolist(), counts.tolist()):
-            if g > 0 and g in gt_material:
-                votes[gt_material[g]] += c
-        if votes:
-            out[int(p)] = votes.most_common(1)[0][0]
-    return out
-
-
 def score_materials(ws: Workspace) -> dict[str, Any] | None:
     """Part-material accuracy of raw (accepted query answers) and refined labels."""
     stats = {s: collections.Counter() for s in ("raw", "refined")}
@@ -96,7 +80,7 @@ def score_materials(ws: Workspace) -> dict[str, Any] | None:
             _, pred = view_part_map(ws, object_id, view, "raw")
         except ItemError:
             continue
-        truth = _majority_gt_material(gt, pred, gt_material)
+        truth = majority_gt_material(gt, pred, gt_material)
         for source, stage in (("raw", "query"), ("refined", "refine")):
             if not ws.has_record(stage, object_id):
                 continue

@@ -121,22 +121,28 @@ def abo500_scene(src: Path, scene: str, views: int = 2, split: str = "train", ma
     return root
 
 
-def label_records(ws, object_id: str, materials: dict[int, str | None], *, shore=(40, 60, "D")):
-    """segment.json (the ground-truth part maps copied as the segmentation) and query.json
-    with one accepted answer per part; a part mapped to None gets a low-confidence answer."""
+def segment_record(ws, object_id: str) -> None:
+    """segment.json with the ground-truth part maps copied as the segmentation."""
     from physlabel.fsutil import atomic_write_bytes
 
-    record = ws.object_record(object_id)
-    views, answers = {}, []
-    for view in record["views"]:
+    views = {}
+    for view in ws.object_record(object_id)["views"]:
         data = ws.object_file(object_id, view["gt_parts"]).read_bytes()
         rel = f"segment/{view['name']}.parts.png"
         atomic_write_bytes(ws.object_dir(object_id) / rel, data)
         views[view["name"]] = {"status": "ok", "parts": rel}
+    ws.write_record("segment", object_id, {"upstream": ws.record_fingerprint("ingest", object_id), "views": views})
+
+
+def label_records(ws, object_id: str, materials: dict[int, str | None], *, shore=(40, 60, "D")):
+    """segment_record() plus query.json with one accepted answer per part; a part mapped
+    to None gets a low-confidence answer."""
+    segment_record(ws, object_id)
+    answers = []
+    for view in ws.object_record(object_id)["views"]:
         for pid, material in materials.items():
             answers.append({"view": view["name"], "part": pid, "material": material or "plastic",
                             "shore_min": shore[0], "shore_max": shore[1], "shore_scale": shore[2],
                             "confidence": 0.9 if material else 0.2,
                             "status": "accepted" if material else "low_confidence"})
-    ws.write_record("segment", object_id, {"upstream": ws.record_fingerprint("ingest", object_id), "views": views})
     ws.write_record("query", object_id, {"upstream": ws.record_fingerprint("segment", object_id), "answers": answers})

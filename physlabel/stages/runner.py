@@ -13,7 +13,7 @@ import collections
 import logging
 import time
 import traceback
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Protocol
 
@@ -69,8 +69,9 @@ def describe_exception(exc: BaseException) -> str:
 
 
 def drive(name: str, items: list[Any], work: Callable[[Any], tuple[str, str | None]], *,
-          workers: int = 1, progress: bool = True) -> StageReport:
-    """Run `work(item) -> (status, reason)` over items, sequentially or in a process pool."""
+          workers: int = 1, threads: int = 1, progress: bool = True) -> StageReport:
+    """Run `work(item) -> (status, reason)` over items: sequentially, in a process pool
+    (`workers`, CPU-bound stages) or in a thread pool (`threads`, stages waiting on a server)."""
     report = StageReport(stage=name)
     start = time.perf_counter()
     bar = tqdm(total=len(items), desc=name, unit="obj", disable=not progress, dynamic_ncols=True)
@@ -83,11 +84,12 @@ def drive(name: str, items: list[Any], work: Callable[[Any], tuple[str, str | No
         bar.set_postfix(done=report.counts[DONE], failed=report.counts[FAILED], refresh=False)
 
     try:
-        if workers <= 1 or len(items) <= 1:
+        if (workers <= 1 and threads <= 1) or len(items) <= 1:
             for item in items:
                 tally(*work(item))
         else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
+            pool_type = ProcessPoolExecutor if workers > 1 else ThreadPoolExecutor
+            with pool_type(max_workers=max(workers, threads)) as pool:
                 futures = [pool.submit(work, item) for item in items]
                 for future in as_completed(futures):
                     tally(*future.result())
@@ -132,7 +134,11 @@ def run_stage(ws: Workspace, stage: Stage, *, object_ids: Iterable[str] | None =
               force: bool = False, workers: int = 1, progress: bool = True) -> StageReport:
     """Run one per-object stage over the workspace (all ingested objects by default)."""
     ids = list(object_ids) if object_ids is not None else ws.object_ids()
-    report = drive(stage.name, ids, _ObjectWork(ws, stage, force), workers=workers, progress=progress)
-    ws.write_report(stage.name, {**report.as_dict(), "config": stage.config(), "version": __version__,
+    threads = getattr(stage, "object_threads", 1) if workers <= 1 else 1
+    report = drive(stage.name, ids, _ObjectWork(ws, stage, force), workers=workers, threads=threads,
+                   progress=progress)
+    # A stage may add workspace-wide figures (e.g. the query stage: calls, latency, tokens).
+    extra = stage.summary(ws) if hasattr(stage, "summary") else {}
+    ws.write_report(stage.name, {**report.as_dict(), **extra, "config": stage.config(), "version": __version__,
                                  "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     return report

@@ -1,0 +1,46 @@
+"""`physlabel query WS`."""
+from __future__ import annotations
+
+import click
+
+from physlabel.query.stage import QueryStage
+from physlabel.stages.runner import run_stage
+from physlabel.workspace import Workspace
+
+from physlabel.cli.common import force_option, print_report, quiet_option, workers_option
+from physlabel.cli.vlm_options import backend_options, vlm_options
+
+
+@click.command("query")
+@click.argument("ws", type=click.Path(file_okay=False))
+@vlm_options
+@click.option("--min-confidence", type=click.FloatRange(0, 1), default=0.5, show_default=True,
+              help="Answers below this confidence are kept as low_confidence and not used downstream.")
+@click.option("--panel-size", type=click.IntRange(32), default=336, show_default=True, help="Pixels per panel side.")
+@click.option("--panel-format", type=click.Choice(["jpeg", "png"]), default="jpeg", show_default=True)
+@click.option("--save-panels", is_flag=True, help="Keep the query images under objects/<id>/query/.")
+@click.option("--prompt-version", default="query_v1", show_default=True, help="Template in prompts/.")
+@force_option
+@workers_option
+@quiet_option
+def query(ws, backend, url, model, dialect, api_key_env, concurrency, rps, connect_timeout, read_timeout,
+          max_retries, device, noise, seed, min_confidence, panel_size, panel_format, save_panels, prompt_version,
+          force, workers, quiet):
+    """Ask a vision-language model for each part's material and Shore range.
+
+    Per (view, part): a three-panel image (whole object | part highlighted | close-up)
+    and the prompt; answers are validated against the schema and cached in
+    WS/cache/vlm.sqlite, so a rerun never repeats a finished call.
+    """
+    workspace = Workspace.open(ws)
+    options = backend_options(backend, url, model, dialect, api_key_env, concurrency, rps, connect_timeout,
+                              read_timeout, max_retries, device, noise, seed, table=workspace.materials)
+    if backend == "mock":
+        click.echo("query: mock backend - answers come from ground truth (or a colour rule), not a model", err=True)
+    stage = QueryStage(backend=backend, backend_options=options, min_confidence=min_confidence,
+                       panel_size=panel_size, panel_format=panel_format, save_panels=save_panels,
+                       prompt_version=prompt_version)
+    print_report(run_stage(workspace, stage, force=force, workers=workers, progress=not quiet))
+    summary = workspace.read_report("query") or {}
+    click.echo(f"calls made {summary.get('calls_made', 0)}, cached {summary.get('calls_cached', 0)}; "
+               f"answers {summary.get('answers', {})}")

@@ -1,0 +1,84 @@
+"""The three-panel query image: whole object | part highlighted | tight crop of the part.
+
+Per view, the whole-object panel, its dimmed copy and the part map at panel resolution are
+made once; each part then costs one crop, one select and one contour (a few ms at 512 px).
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+DIM = 0.35  # brightness kept by the other parts in the highlighted panel
+OUTLINE = (255, 40, 40)
+
+
+def _bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return None
+    return int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1
+
+
+def _square(box: tuple[int, int, int, int] | None, shape: tuple[int, int], margin: float) -> tuple[int, int, int]:
+    """(x, y, side) of a square around the box with a relative margin."""
+    if box is None:
+        return 0, 0, max(shape)
+    x0, y0, x1, y1 = box
+    side = int(np.ceil(max(x1 - x0, y1 - y0) * (1 + 2 * margin))) + 2
+    return int(round((x0 + x1 - side) / 2)), int(round((y0 + y1 - side) / 2)), side
+
+
+def _crop(image: np.ndarray, square: tuple[int, int, int], size: int, *, fill: int = 255,
+          interpolation: int | None = None) -> np.ndarray:
+    """Square crop (padded with `fill` outside the image), resized to size x size."""
+    x, y, side = square
+    H, W = image.shape[:2]
+    out = np.full((side, side) + image.shape[2:], fill, dtype=image.dtype)
+    sx0, sy0, sx1, sy1 = max(x, 0), max(y, 0), min(x + side, W), min(y + side, H)
+    if sx1 > sx0 and sy1 > sy0:
+        out[sy0 - y:sy1 - y, sx0 - x:sx1 - x] = image[sy0:sy1, sx0:sx1]
+    if interpolation is None:
+        interpolation = cv2.INTER_AREA if side > size else cv2.INTER_LINEAR
+    return cv2.resize(out, (size, size), interpolation=interpolation)
+
+
+class PanelComposer:
+    """Three-panel images for every part of one view."""
+
+    def __init__(self, rgb: np.ndarray, parts: np.ndarray, *, foreground: np.ndarray | None = None,
+                 panel: int = 336, margin: float = 0.15):
+        self.rgb, self.parts, self.panel, self.margin = rgb, parts, panel, margin
+        obj = foreground if foreground is not None else parts > 0
+        self.obj_square = _square(_bbox(obj | (parts > 0)), parts.shape, 0.05)
+        self.whole = _crop(rgb, self.obj_square, panel)
+        self.dimmed = (self.whole.astype(np.float32) * DIM + 255 * (1 - DIM) * 0.3).astype(np.uint8)
+        self.small_parts = _crop(parts.astype(np.int32), self.obj_square, panel, fill=0,
+                                 interpolation=cv2.INTER_NEAREST)
+        self._sep = np.full((panel, 2, 3), 255, np.uint8)
+
+    def compose(self, part_id: int) -> np.ndarray:
+        """panel x (3 * panel + 4) x 3 uint8 RGB."""
+        small = self.small_parts == part_id
+        highlighted = np.where(small[:, :, None], self.whole, self.dimmed)
+        contours, _ = cv2.findContours(small.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(highlighted, contours, -1, OUTLINE, max(1, self.panel // 150))
+        crop = _crop(self.rgb, _square(_bbox(self.parts == part_id), self.parts.shape, self.margin), self.panel)
+        return np.concatenate([self.whole, self._sep, highlighted, self._sep, crop], axis=1)
+
+
+def compose_panels(rgb: np.ndarray, parts: np.ndarray, part_id: int, **kw) -> np.ndarray:
+    return PanelComposer(rgb, parts, **kw).compose(part_id)
+
+
+def encode(image: np.ndarray, fmt: str = "jpeg", quality: int = 90) -> tuple[bytes, str]:
+    """Encoded bytes and MIME type (JPEG is smaller to send; PNG is lossless)."""
+    bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    if fmt == "png":
+        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        mime = "image/png"
+    else:
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        mime = "image/jpeg"
+    if not ok:
+        raise ValueError("panel encoding failed")
+    return buf.tobytes(), mime

@@ -1,0 +1,209 @@
+"""Query: every segmented part gets a material and a Shore range from a vision-language model.
+
+Per (view, part): a three-panel image and the prompt go to the backend through the cached
+client; each answer is validated against the schema and kept with its status (accepted,
+low_confidence, invalid, error). Only accepted answers are used downstream.
+"""
+from __future__ import annotations
+
+import logging
+import statistics
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from physlabel.errors import ItemError, UserError
+from physlabel.fsutil import atomic_write_bytes
+from physlabel.imageio import load_mask, read_label_png, read_rgb
+from physlabel.labels import majority_gt_material
+from physlabel.query.panels import PanelComposer, encode
+from physlabel.vlm.base import VLMRequest, build_backend
+from physlabel.vlm.cache import CallCache
+from physlabel.vlm.client import CallResult, VLMClient
+from physlabel.vlm.prompts import render
+from physlabel.vlm.schema import ERROR, INVALID, part_schema, validate_part_answer
+from physlabel.workspace import Workspace
+
+log = logging.getLogger(__name__)
+
+
+def cache_path(ws: Workspace) -> Path:
+    return ws.root / "cache" / "vlm.sqlite"
+
+
+class VLMStage:
+    """What the query and refine stages share: a lazily built backend + cached client."""
+
+    name = ""
+    upstream = ""
+    prompt_version = ""
+
+    def __init__(self, *, backend: str = "mock", backend_options: dict[str, Any] | None = None,
+                 answer_retries: int = 1):
+        self.backend_name = backend
+        self.backend_options = dict(backend_options or {})
+        self.answer_retries = answer_retries
+        self._client: VLMClient | None = None
+        if backend == "http":
+            self.client  # fail early on bad options, before any object is touched
+
+    @property
+    def object_threads(self) -> int:
+        """Objects in flight at once, so the backend's pool never drains between objects."""
+        return max(1, self.client.backend.concurrency // 4)
+
+    @property
+    def client(self) -> VLMClient:
+        if self._client is None:
+            backend = build_backend(self.backend_name, **self.backend_options)
+            self._client = VLMClient(backend, None, prompt_version=self.prompt_version,
+                                     answer_retries=self.answer_retries)
+        return self._client
+
+    def client_for(self, ws: Workspace) -> VLMClient:
+        client = self.client
+        if client.cache is None:
+            client.cache = CallCache(cache_path(ws))
+        return client
+
+    def backend_config(self) -> dict[str, Any]:
+        backend = self.client.backend
+        return {"backend": backend.name, "model": backend.model, "params": backend.params(),
+                "prompt_version": self.prompt_version}
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_client"] = None  # each process builds its own backend and cache connection
+        return state
+
+
+class QueryStage(VLMStage):
+    name = "query"
+    upstream = "segment"
+
+    def __init__(self, *, min_confidence: float = 0.5, panel_size: int = 336, panel_format: str = "jpeg",
+                 save_panels: bool = False, prompt_version: str = "query_v1", **kw: Any):
+        if not 0 <= min_confidence <= 1:
+            raise UserError("--min-confidence must lie in [0, 1]")
+        if panel_size < 32:
+            raise UserError("--panel-size must be at least 32 pixels")
+        self.prompt_version = prompt_version
+        render(prompt_version, vocabulary="")  # the template must exist
+        self.min_confidence, self.panel_size, self.panel_format = min_confidence, panel_size, panel_format
+        self.save_panels = save_panels
+        super().__init__(**kw)
+
+    def config(self) -> dict[str, Any]:
+        return {**self.backend_config(), "min_confidence": self.min_confidence, "panel_size": self.panel_size,
+                "panel_format": self.panel_format}
+
+    def summary(self, ws: Workspace) -> dict[str, Any]:
+        return query_report(ws)
+
+    def _requests(self, ws: Workspace, object_id: str) -> tuple[list[dict[str, Any]], list[VLMRequest], list[dict]]:
+        record = ws.object_record(object_id)
+        segment = ws.read_record("segment", object_id) or {}
+        vocabulary = ws.materials.names
+        prompt = render(self.prompt_version, vocabulary="\n".join(f"- {m}" for m in vocabulary))
+        schema = part_schema(vocabulary)
+        gt_parts = (record.get("gt") or {}).get("parts")
+        items, requests, failed = [], [], []
+        for view in record["views"]:
+            seg = segment.get("views", {}).get(view["name"])
+            if not seg or seg.get("status") != "ok":
+                continue
+            try:
+                rgb = read_rgb(ws.object_file(object_id, view["image"]))
+                parts = read_label_png(ws.object_file(object_id, seg["parts"]))
+                fg = load_mask(ws.object_file(object_id, seg["foreground"])) if seg.get("foreground") else None
+            except (ItemError, OSError) as exc:
+                failed.append({"view": view["name"], "reason": str(exc)})
+                continue
+            truth = {}
+            if gt_parts and view.get("gt_parts"):
+                gt_map = read_label_png(ws.object_file(object_id, view["gt_parts"]))
+                truth = majority_gt_material(gt_map, parts, {int(k): v["material"] for k, v in gt_parts.items()})
+            composer = PanelComposer(rgb, parts, foreground=fg, panel=self.panel_size)
+            counts = np.bincount(parts.ravel())
+            for pid in np.flatnonzero(counts).tolist():
+                if pid == 0:
+                    continue
+                panels = composer.compose(pid)
+                data, mime = encode(panels, self.panel_format)
+                if self.save_panels:
+                    ext = "png" if self.panel_format == "png" else "jpg"
+                    atomic_write_bytes(ws.object_dir(object_id) / "query" / f"{view['name']}_p{pid}.{ext}", data)
+                hints: dict[str, Any] = {"key": f"{object_id}/{view['name']}/{pid}",
+                                         "mean_rgb": list(cv2.mean(rgb, mask=(parts == pid).astype(np.uint8))[:3])}
+                if pid in truth:
+                    hints["truth"] = truth[pid]
+                    gt_part = _gt_part_for(gt_parts, truth[pid], gt_map, parts, pid)
+                    if gt_part:
+                        hints["truth_shore"], hints["truth_scale"] = gt_part.get("shore"), gt_part.get("shore_scale")
+                items.append({"view": view["name"], "part": pid})
+                requests.append(VLMRequest(images=[data], mime=mime, prompt=prompt, schema=schema, task="query",
+                                           choices={"material": vocabulary}, hints=hints))
+        return items, requests, failed
+
+    def process(self, ws: Workspace, object_id: str) -> dict[str, Any]:
+        client = self.client_for(ws)
+        items, requests, failed_views = self._requests(ws, object_id)
+        if not requests:
+            raise ItemError("no segmented parts to query" + (f" ({failed_views[0]['reason']})" if failed_views else ""))
+        vocabulary = ws.materials.names
+        results = client.ask_many(requests, lambda text: validate_part_answer(text, vocabulary, 0.0).answer is not None)
+        answers = [self._answer(item, result, vocabulary) for item, result in zip(items, results)]
+        return {"answers": answers, "failed_views": failed_views, "mock": client.backend.name == "mock",
+                "calls": {"made": sum(not r.cached for r in results), "cached": sum(r.cached for r in results),
+                          "attempts": sum(r.attempts for r in results)},
+                "usage": {k: sum(r.usage.get(k, 0) for r in results) for k in ("prompt_tokens", "completion_tokens")}}
+
+    def _answer(self, item: dict[str, Any], result: CallResult, vocabulary: list[str]) -> dict[str, Any]:
+        base = {**item, "cached": result.cached, "latency_s": round(result.latency_s, 4), "attempts": result.attempts}
+        if result.mock:
+            base["mock"] = True
+        if result.text is None:
+            return {**base, "status": ERROR, "error_kind": result.error_kind, "error": result.error}
+        checked = validate_part_answer(result.text, vocabulary, self.min_confidence)
+        if checked.answer is None:
+            return {**base, "status": INVALID, "error_kind": "invalid_answer", "error": checked.error,
+                    "raw": result.text[:500]}
+        return {**base, **checked.answer, "status": checked.status}
+
+
+def _gt_part_for(gt_parts: dict, material: str, gt_map: np.ndarray, parts: np.ndarray, pid: int) -> dict | None:
+    """The ground-truth part covering most of predicted part `pid` (for the mock's Shore hint)."""
+    ids, counts = np.unique(gt_map[parts == pid], return_counts=True)
+    for gid in ids[np.argsort(-counts)]:
+        entry = gt_parts.get(str(int(gid)))
+        if entry and entry.get("material") == material:
+            return entry
+    return None
+
+
+def query_report(ws: Workspace) -> dict[str, Any]:
+    """Totals over the workspace's query records: calls, failures by kind, latency, tokens."""
+    made = cached = 0
+    statuses: dict[str, int] = {}
+    kinds: dict[str, int] = {}
+    latencies: list[float] = []
+    tokens = {"prompt_tokens": 0, "completion_tokens": 0}
+    for _, rec in ws.iter_records("query"):
+        made += rec.get("calls", {}).get("made", 0)
+        cached += rec.get("calls", {}).get("cached", 0)
+        for k in tokens:
+            tokens[k] += rec.get("usage", {}).get(k, 0)
+        for a in rec.get("answers", []):
+            statuses[a["status"]] = statuses.get(a["status"], 0) + 1
+            if a.get("error_kind"):
+                kinds[a["error_kind"]] = kinds.get(a["error_kind"], 0) + 1
+            if not a.get("cached"):
+                latencies.append(a.get("latency_s", 0.0))
+    pct = {}
+    if latencies:
+        q = statistics.quantiles(latencies, n=100, method="inclusive") if len(latencies) > 1 else latencies * 99
+        pct = {"p50": q[49], "p90": q[89], "p99": q[98], "max": max(latencies)}
+    return {"calls_made": made, "calls_cached": cached, "answers": statuses, "failures_by_kind": kinds,
+            "latency_s": pct, "tokens": tokens}

@@ -1,0 +1,69 @@
+"""What every vision-language backend takes and returns, and the registry that builds them.
+
+Backends: `http` (OpenAI-compatible servers: vLLM, Ollama, llama.cpp, llama-cpp-python),
+`local` (transformers, in-process) and `mock` (no model; for tests, benchmarks and for
+measuring what refinement buys — its records say "mock": true).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from physlabel.errors import UserError
+
+BACKENDS = ("http", "local", "mock")
+
+
+@dataclass
+class VLMRequest:
+    images: list[bytes]  # encoded images, in the order the prompt names them
+    prompt: str
+    schema: dict[str, Any]  # JSON schema of the answer
+    task: str  # "query" (one part) or "refine" (a composite of all views)
+    mime: str = "image/jpeg"
+    # Closed answer sets a scoring backend can rank instead of generating (task-specific).
+    choices: dict[str, list[str]] = field(default_factory=dict)
+    # Facts only the mock backend may read (ground truth, a stable item key). Never sent.
+    hints: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Completion:
+    text: str
+    usage: dict[str, int] = field(default_factory=dict)  # prompt_tokens, completion_tokens
+    latency_s: float = 0.0
+    attempts: int = 1
+    mock: bool = False
+
+
+class VLMError(Exception):
+    """A call that failed for good (after its retries). `kind` names the failure class."""
+
+    def __init__(self, kind: str, message: str, attempts: int = 1):
+        super().__init__(message)
+        self.kind = kind
+        self.attempts = attempts
+
+
+class VLMBackend(Protocol):
+    name: str
+    model: str
+    concurrency: int  # calls the backend can usefully take at once
+
+    def params(self) -> dict[str, Any]: ...  # what determines an answer (goes into the cache key)
+
+    def complete(self, request: VLMRequest) -> Completion: ...
+
+
+def build_backend(name: str, **options: Any) -> VLMBackend:
+    """Build a backend by name; heavy dependencies are imported only here."""
+    if name == "mock":
+        from physlabel.vlm.mock import MockBackend
+        return MockBackend(**options)
+    if name == "http":
+        from physlabel.vlm.http import HttpBackend
+        return HttpBackend(**options)
+    if name == "local":
+        from physlabel.vlm.local import LocalBackend
+        return LocalBackend(**options)
+    raise UserError(f"unknown VLM backend {name!r} (choose from {', '.join(BACKENDS)})")

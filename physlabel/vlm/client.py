@@ -1,0 +1,82 @@
+"""Cached, validated, concurrent calls to a backend: what the query and refine stages use."""
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from physlabel.vlm.base import Completion, VLMBackend, VLMError, VLMRequest
+from physlabel.vlm.cache import CallCache, cache_key
+
+
+@dataclass
+class CallResult:
+    text: str | None  # None when the call failed
+    cached: bool
+    usage: dict[str, int] = field(default_factory=dict)
+    latency_s: float = 0.0
+    attempts: int = 0
+    mock: bool = False
+    error_kind: str | None = None
+    error: str | None = None
+
+
+class VLMClient:
+    """One backend + the workspace cache + a bounded pool shared by all objects in flight."""
+
+    def __init__(self, backend: VLMBackend, cache: CallCache | None, *, prompt_version: str,
+                 answer_retries: int = 1):
+        self.backend = backend
+        self.cache = cache
+        self.prompt_version = prompt_version
+        self.answer_retries = answer_retries
+        self._pool: ThreadPoolExecutor | None = None
+
+    def key(self, request: VLMRequest) -> str:
+        return cache_key(images=request.images, prompt=request.prompt, prompt_version=self.prompt_version,
+                         backend=self.backend.name, model=self.backend.model, params=self.backend.params())
+
+    def ask(self, request: VLMRequest, is_valid: Callable[[str], bool] = lambda _: True) -> CallResult:
+        """One call, from the cache when it was made before; an invalid answer is asked again
+        up to `answer_retries` times, and the last answer is what gets cached and judged."""
+        key = self.key(request)
+        if self.cache is not None:
+            hit = self.cache.get(key)
+            if hit is not None:
+                return CallResult(text=hit["text"], cached=True, usage=hit.get("usage", {}),
+                                  latency_s=0.0, attempts=0, mock=hit.get("mock", False))
+        start = time.perf_counter()
+        attempts = 0
+        usage: dict[str, int] = {}
+        completion: Completion | None = None
+        try:
+            for _ in range(1 + self.answer_retries):
+                completion = self.backend.complete(request)
+                attempts += completion.attempts
+                for k, v in completion.usage.items():
+                    usage[k] = usage.get(k, 0) + int(v)
+                if is_valid(completion.text):
+                    break
+        except VLMError as exc:
+            return CallResult(text=None, cached=False, latency_s=time.perf_counter() - start,
+                              attempts=attempts + exc.attempts, error_kind=exc.kind, error=str(exc))
+        assert completion is not None
+        result = CallResult(text=completion.text, cached=False, usage=usage, latency_s=time.perf_counter() - start,
+                            attempts=attempts, mock=completion.mock)
+        if self.cache is not None:
+            self.cache.put(key, {"text": completion.text, "usage": usage, "mock": completion.mock})
+        return result
+
+    def ask_many(self, requests: list[VLMRequest], is_valid: Callable[[str], bool] = lambda _: True) -> list[CallResult]:
+        """All requests through the shared pool (at most `backend.concurrency` in flight)."""
+        if self.backend.concurrency <= 1 or len(requests) <= 1:
+            return [self.ask(r, is_valid) for r in requests]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=self.backend.concurrency, thread_name_prefix="vlm")
+        return list(self._pool.map(lambda r: self.ask(r, is_valid), requests))
+
+    def __getstate__(self):  # process pools rebuild the thread pool on their side
+        state = dict(self.__dict__)
+        state["_pool"] = None
+        return state

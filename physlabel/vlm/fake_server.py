@@ -1,0 +1,130 @@
+"""A loopback OpenAI-compatible (and Ollama /api/chat) server for tests and benchmarks.
+
+It is a mock: it answers with `answer_fn(request_json) -> str` (the message content) and
+can inject faults per request: slow answers, HTTP 500, 429 with Retry-After, malformed
+JSON content, a wrong material, a truncated body, or a hang past the client's timeout.
+Binds to 127.0.0.1 only.
+"""
+from __future__ import annotations
+
+import json
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any, Callable
+
+FAULTS = ("slow", "500", "429", "malformed", "wrong_material", "truncated", "hang")
+
+
+def default_answer(_: dict[str, Any]) -> str:
+    return json.dumps({"material": "plastic", "shore_scale": "D", "shore_min": 60, "shore_max": 70, "confidence": 0.9})
+
+
+class FakeVLMServer:
+    def __init__(self, *, answer_fn: Callable[[dict[str, Any]], str] = default_answer, delay_s: float = 0.0,
+                 faults: Callable[[int], str | None] | None = None, slow_s: float = 0.5, hang_s: float = 3.0,
+                 retry_after: str = "1"):
+        self.answer_fn, self.delay_s, self.faults = answer_fn, delay_s, faults or (lambda i: None)
+        self.slow_s, self.hang_s, self.retry_after = slow_s, hang_s, retry_after
+        self.requests: list[dict[str, Any]] = []
+        self.headers: list[dict[str, str]] = []
+        self._count = 0
+        self._lock = threading.Lock()
+        server = self
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args):  # quiet
+                pass
+
+            def do_POST(self):
+                try:
+                    self._handle()
+                except (BrokenPipeError, ConnectionResetError):
+                    pass  # the client gave up (a timeout it was meant to hit)
+
+            def _handle(self):
+                length = int(self.headers.get("Content-Length", 0))
+                body = json.loads(self.rfile.read(length) or b"{}")
+                with server._lock:
+                    index = server._count
+                    server._count += 1
+                    server.requests.append(body)
+                    server.headers.append(dict(self.headers))
+                fault = server.faults(index)
+                if server.delay_s:
+                    time.sleep(server.delay_s)
+                if fault == "slow":
+                    time.sleep(server.slow_s)
+                if fault == "hang":
+                    time.sleep(server.hang_s)
+                if fault == "500":
+                    return self._send(500, b'{"error": "injected"}')
+                if fault == "429":
+                    return self._send(429, b'{"error": "slow down"}', {"Retry-After": server.retry_after})
+                content = server.answer_fn(body)
+                if fault == "malformed":
+                    content = content[: len(content) // 2]
+                elif fault == "wrong_material":
+                    content = json.dumps({**json.loads(content), "material": "unobtainium"})
+                payload = self._payload(content)
+                if fault == "truncated":
+                    self.send_response(200)
+                    self.send_header("Content-Type", "application/json")
+                    self.send_header("Content-Length", str(len(payload)))
+                    self.end_headers()
+                    self.wfile.write(payload[: len(payload) // 2])
+                    self.wfile.flush()
+                    self.close_connection = True
+                    return
+                self._send(200, payload)
+
+            def _payload(self, content: str) -> bytes:
+                if self.path.startswith("/api/chat"):
+                    return json.dumps({"message": {"role": "assistant", "content": content},
+                                       "prompt_eval_count": 100, "eval_count": 20, "done": True}).encode()
+                return json.dumps({"choices": [{"index": 0, "message": {"role": "assistant", "content": content}}],
+                                   "usage": {"prompt_tokens": 100, "completion_tokens": 20}}).encode()
+
+            def _send(self, code: int, payload: bytes, headers: dict[str, str] | None = None):
+                self.send_response(code)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(payload)))
+                for k, v in (headers or {}).items():
+                    self.send_header(k, v)
+                self.end_headers()
+                self.wfile.write(payload)
+
+        self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self._httpd.daemon_threads = True
+        self._thread = threading.Thread(target=self._httpd.serve_forever, daemon=True)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self._httpd.server_address[1]}"
+
+    def __enter__(self) -> "FakeVLMServer":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._httpd.shutdown()
+        self._httpd.server_close()
+
+
+def main() -> None:
+    """`python -m physlabel.vlm.fake_server --delay 0.1`: serve until killed (benchmarks run
+    the server in its own process, as a real server would be); prints the URL."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("--delay", type=float, default=0.0, help="seconds before every answer")
+    args = ap.parse_args()
+    server = FakeVLMServer(delay_s=args.delay)
+    print(server.url, flush=True)
+    server._httpd.serve_forever()
+
+
+if __name__ == "__main__":
+    main()

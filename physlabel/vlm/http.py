@@ -1,0 +1,198 @@
+"""OpenAI-compatible chat completions over HTTP, with each server's structured-output dialect.
+
+Dialects (facts: docs/query.md):
+- `openai` / `vllm`: /v1/chat/completions, response_format json_schema (strict);
+- `llamacpp` (llama-server): /v1/chat/completions, response_format json_schema {schema};
+- `llama-cpp-python`: /v1/chat/completions, response_format json_object + schema, and no
+  integer min/max in the schema (it does not enforce them);
+- `ollama`: native /api/chat with `format: SCHEMA` and images as base64 strings.
+Retries with exponential backoff and full jitter on connection errors, timeouts, truncated
+or non-JSON bodies, 5xx and 429 (Retry-After honoured); a shared requests-per-second cap.
+The API key comes from an environment variable and is never logged, stored or cached.
+"""
+from __future__ import annotations
+
+import base64
+import email.utils
+import logging
+import os
+import random
+import threading
+import time
+from typing import Any
+
+import requests
+from requests.adapters import HTTPAdapter
+
+from physlabel.errors import UserError
+from physlabel.vlm.base import Completion, VLMError, VLMRequest
+
+log = logging.getLogger(__name__)
+DIALECTS = ("openai", "vllm", "llamacpp", "llama-cpp-python", "ollama")
+DEFAULT_KEY_ENV = "PHYSLABEL_API_KEY"
+
+
+class RateLimiter:
+    """At most `rps` request starts per second across threads (None = unlimited)."""
+
+    def __init__(self, rps: float | None):
+        self.interval = 1.0 / rps if rps else 0.0
+        self._next = time.monotonic()
+        self._lock = threading.Lock()
+
+    def wait(self) -> None:
+        if not self.interval:
+            return
+        with self._lock:
+            now = time.monotonic()
+            start = max(now, self._next)
+            self._next = start + self.interval
+        if start > now:
+            time.sleep(start - now)
+
+
+def retry_after_seconds(value: str | None) -> float | None:
+    if not value:
+        return None
+    try:
+        return max(0.0, float(value))
+    except ValueError:
+        try:
+            when = email.utils.parsedate_to_datetime(value)
+        except (TypeError, ValueError):
+            return None
+        return max(0.0, when.timestamp() - time.time())
+
+
+class HttpBackend:
+    name = "http"
+
+    def __init__(self, *, url: str, model: str, dialect: str = "openai", api_key_env: str = DEFAULT_KEY_ENV,
+                 concurrency: int = 8, connect_timeout: float = 10.0, read_timeout: float = 120.0,
+                 max_retries: int = 4, backoff_base: float = 0.5, backoff_max: float = 30.0,
+                 rps: float | None = None, max_tokens: int = 256, temperature: float = 0.0, **_: Any):
+        if dialect not in DIALECTS:
+            raise UserError(f"unknown server dialect {dialect!r} (choose from {', '.join(DIALECTS)})")
+        if not url or not url.startswith(("http://", "https://")):
+            raise UserError(f"--url must be an http(s) URL of the server, got {url!r}")
+        if not model:
+            raise UserError("--model is required with --backend http (the server's model name)")
+        base = url.rstrip("/")
+        self.base_url = base[:-3] if base.endswith("/v1") else base
+        self.model, self.dialect = model, dialect
+        self.concurrency = max(1, int(concurrency))
+        self.timeout = (connect_timeout, read_timeout)
+        self.max_retries, self.backoff_base, self.backoff_max = max_retries, backoff_base, backoff_max
+        self.max_tokens, self.temperature = max_tokens, temperature
+        self.api_key_env = api_key_env
+        self._limiter = RateLimiter(rps)
+        self._local = threading.local()
+
+    def params(self) -> dict[str, Any]:
+        return {"dialect": self.dialect, "temperature": self.temperature, "max_tokens": self.max_tokens}
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state.pop("_local", None)
+        state["_limiter"] = RateLimiter(1.0 / self._limiter.interval if self._limiter.interval else None)
+        return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._local = threading.local()
+
+    def _session(self) -> requests.Session:
+        session = getattr(self._local, "session", None)
+        if session is None:
+            session = requests.Session()
+            adapter = HTTPAdapter(pool_connections=1, pool_maxsize=self.concurrency)
+            session.mount("http://", adapter)
+            session.mount("https://", adapter)
+            key = os.environ.get(self.api_key_env)
+            if key:
+                session.headers["Authorization"] = f"Bearer {key}"
+            self._local.session = session
+        return session
+
+    # --- payloads per dialect -------------------------------------------------------------
+    def _endpoint_and_payload(self, req: VLMRequest) -> tuple[str, dict[str, Any]]:
+        images = [base64.b64encode(img).decode("ascii") for img in req.images]
+        schema = req.schema
+        if self.dialect == "ollama":
+            return f"{self.base_url}/api/chat", {
+                "model": self.model, "stream": False, "format": schema,
+                "messages": [{"role": "user", "content": req.prompt, "images": images}],
+                "options": {"temperature": self.temperature, "num_predict": self.max_tokens},
+            }
+        if self.dialect == "llama-cpp-python":
+            response_format = {"type": "json_object", "schema": _without_integer_bounds(schema)}
+        elif self.dialect == "llamacpp":
+            response_format = {"type": "json_schema", "json_schema": {"schema": schema}}
+        else:
+            response_format = {"type": "json_schema", "json_schema": {"name": req.task, "strict": True, "schema": schema}}
+        content: list[dict[str, Any]] = [{"type": "text", "text": req.prompt}]
+        content += [{"type": "image_url", "image_url": {"url": f"data:{req.mime};base64,{b64}"}} for b64 in images]
+        return f"{self.base_url}/v1/chat/completions", {
+            "model": self.model, "temperature": self.temperature, "max_tokens": self.max_tokens,
+            "messages": [{"role": "user", "content": content}], "response_format": response_format,
+        }
+
+    def _parse(self, body: dict[str, Any]) -> tuple[str, dict[str, int]]:
+        if self.dialect == "ollama":
+            text = body["message"]["content"]
+            usage = {"prompt_tokens": int(body.get("prompt_eval_count", 0)), "completion_tokens": int(body.get("eval_count", 0))}
+        else:
+            text = body["choices"][0]["message"]["content"]
+            u = body.get("usage") or {}
+            usage = {"prompt_tokens": int(u.get("prompt_tokens", 0)), "completion_tokens": int(u.get("completion_tokens", 0))}
+        if not isinstance(text, str):
+            raise TypeError("message content is not text")
+        return text, usage
+
+    # --- the call with retries ------------------------------------------------------------
+    def complete(self, request: VLMRequest) -> Completion:
+        url, payload = self._endpoint_and_payload(request)
+        start = time.perf_counter()
+        last_kind, last_msg = "connection", ""
+        for attempt in range(1, self.max_retries + 2):
+            self._limiter.wait()
+            wait: float | None = None
+            try:
+                resp = self._session().post(url, json=payload, timeout=self.timeout)
+                if resp.status_code == 429:
+                    last_kind, last_msg = "http_429", "rate limited (HTTP 429)"
+                    wait = retry_after_seconds(resp.headers.get("Retry-After"))
+                elif resp.status_code >= 500:
+                    last_kind, last_msg = "http_5xx", f"server error (HTTP {resp.status_code})"
+                elif resp.status_code >= 400:
+                    raise VLMError("http_4xx", f"request refused (HTTP {resp.status_code}): {resp.text[:200]}", attempt)
+                else:
+                    try:
+                        text, usage = self._parse(resp.json())
+                    except (ValueError, KeyError, IndexError, TypeError) as exc:
+                        last_kind, last_msg = "bad_response", f"unusable response body ({type(exc).__name__})"
+                    else:
+                        return Completion(text=text, usage=usage, latency_s=time.perf_counter() - start, attempts=attempt)
+            except requests.Timeout:
+                last_kind, last_msg = "timeout", f"no answer within {self.timeout[1]:g} s"
+            except (requests.ConnectionError, requests.exceptions.ChunkedEncodingError) as exc:
+                last_kind, last_msg = "connection", f"connection failed ({type(exc).__name__})"
+            if attempt > self.max_retries:
+                break
+            if wait is None:  # exponential backoff with full jitter
+                wait = random.uniform(0, min(self.backoff_max, self.backoff_base * 2 ** (attempt - 1)))
+            log.debug("retrying after %s (attempt %d, waiting %.2f s)", last_kind, attempt, wait)
+            time.sleep(min(wait, self.backoff_max))
+        raise VLMError(last_kind, f"{last_msg}; gave up after {self.max_retries + 1} attempts", self.max_retries + 1)
+
+
+def _without_integer_bounds(schema: Any) -> Any:
+    if isinstance(schema, dict):
+        out = {k: _without_integer_bounds(v) for k, v in schema.items()}
+        if out.get("type") == "integer":
+            out.pop("minimum", None)
+            out.pop("maximum", None)
+        return out
+    if isinstance(schema, list):
+        return [_without_integer_bounds(v) for v in schema]
+    return schema

@@ -1,0 +1,108 @@
+"""A mock vision-language model: no weights, deterministic for a seed. Every answer it gives
+is marked as a mock in the records.
+
+With ground truth (hints["truth"]) it answers the true material, except that with
+probability `noise` it answers a plausible wrong one (steel for aluminum, leather for
+fabric, ...). That makes it the instrument for measuring what cross-view refinement buys.
+Without ground truth it answers by a simple colour rule. On the refine task it reports
+the labels that disagree with the truth, missing each with probability `refine_noise`.
+"""
+from __future__ import annotations
+
+import colorsys
+import hashlib
+import json
+from typing import Any
+
+import numpy as np
+
+from physlabel.material_table import MaterialTable, load_table
+from physlabel.vlm.base import Completion, VLMRequest
+
+# Materials that look alike in product photos: the wrong answers a real model gives.
+LOOKALIKES = {
+    "wood": ["paper", "plastic", "leather"], "steel": ["aluminum", "plastic"],
+    "aluminum": ["steel", "plastic"], "plastic": ["ceramic", "rubber", "glass", "wood"],
+    "rubber": ["plastic", "foam", "leather"], "foam": ["fabric", "rubber"],
+    "fabric": ["leather", "foam", "paper"], "leather": ["fabric", "plastic", "rubber"],
+    "glass": ["plastic", "ceramic"], "ceramic": ["plastic", "stone", "glass"],
+    "stone": ["ceramic", "plastic"], "paper": ["wood", "fabric", "plastic"],
+}
+
+
+class MockBackend:
+    name = "mock"
+
+    def __init__(self, *, table: MaterialTable | None = None, noise: float = 0.0, refine_noise: float = 0.05,
+                 low_confidence_rate: float = 0.03, seed: int = 0, model: str = "mock-vlm"):
+        if not 0 <= noise <= 1 or not 0 <= refine_noise <= 1:
+            raise ValueError("noise must lie in [0, 1]")
+        self.table = table or load_table()
+        self.noise, self.refine_noise = noise, refine_noise
+        self.low_confidence_rate = low_confidence_rate
+        self.seed = seed
+        self.model = model
+        self.concurrency = 1
+
+    def params(self) -> dict[str, Any]:
+        return {"noise": self.noise, "refine_noise": self.refine_noise, "seed": self.seed,
+                "low_confidence_rate": self.low_confidence_rate}
+
+    def _rng(self, task: str, key: str) -> np.random.Generator:
+        digest = hashlib.sha1(f"{self.seed}|{task}|{key}".encode()).hexdigest()
+        return np.random.default_rng(int(digest[:16], 16))
+
+    def complete(self, request: VLMRequest) -> Completion:
+        if request.task == "refine":
+            text = json.dumps({"corrections": self._refine(request.hints)})
+        else:
+            text = json.dumps(self._query(request.hints))
+        return Completion(text=text, usage={"prompt_tokens": 0, "completion_tokens": 0}, mock=True)
+
+    def _wrong(self, truth: str, rng: np.random.Generator) -> str:
+        options = [m for m in LOOKALIKES.get(truth, []) if m in self.table.by_name] or \
+                  [m for m in self.table.names if m != truth]
+        return options[int(rng.integers(len(options)))]
+
+    def _query(self, hints: dict[str, Any]) -> dict[str, Any]:
+        rng = self._rng("query", str(hints.get("key", "")))
+        truth = hints.get("truth")
+        if truth in self.table.by_name:
+            wrong = rng.random() < self.noise
+            material = self._wrong(truth, rng) if wrong else truth
+            confidence = rng.uniform(0.5, 0.9) if wrong else rng.uniform(0.6, 0.98)
+        else:
+            material, confidence = colour_rule(hints.get("mean_rgb", (128, 128, 128))), 0.6
+        if rng.random() < self.low_confidence_rate:
+            confidence = rng.uniform(0.1, 0.45)
+        m = self.table[material]
+        lo, hi = m.shore.min, m.shore.max
+        truth_shore = hints.get("truth_shore")
+        if material == truth and truth_shore is not None and hints.get("truth_scale") == m.shore.scale:
+            lo, hi = max(0.0, truth_shore - 5), min(100.0, truth_shore + 5)
+        return {"material": material, "shore_scale": m.shore.scale, "shore_min": int(round(lo)),
+                "shore_max": int(round(hi)), "confidence": round(float(confidence), 3)}
+
+    def _refine(self, hints: dict[str, Any]) -> list[dict[str, Any]]:
+        out = []
+        for label in hints.get("labels", []):
+            truth = label.get("truth")
+            if truth is None or label.get("material") == truth:
+                continue
+            rng = self._rng("refine", f"{hints.get('key')}|{label['view']}|{label['part']}")
+            if rng.random() >= self.refine_noise:
+                out.append({"view": label["view"], "part": label["part"], "material": truth})
+        return out
+
+
+def colour_rule(mean_rgb) -> str:
+    """A crude guess from a part's mean colour (the mock's answer when there is no truth)."""
+    r, g, b = (float(c) / 255.0 for c in mean_rgb)
+    h, s, v = colorsys.rgb_to_hsv(r, g, b)
+    if v < 0.25:
+        return "rubber"
+    if s < 0.12:
+        return "ceramic" if v > 0.85 else "steel" if v > 0.5 else "stone"
+    if 15 / 360 <= h <= 45 / 360 and s > 0.25:
+        return "wood"
+    return "plastic"

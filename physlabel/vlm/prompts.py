@@ -1,0 +1,22 @@
+"""Prompt templates from prompts/ (installed as physlabel.prompts): `<task>_v<N>.txt`."""
+from __future__ import annotations
+
+from importlib import resources
+
+from physlabel.errors import UserError
+
+
+def load_template(version: str) -> str:
+    """The template text of e.g. "query_v1"; the version string goes into every cache key."""
+    path = resources.files("physlabel.prompts").joinpath(f"{version}.txt")
+    if not path.is_file():
+        available = sorted(p.name[:-4] for p in resources.files("physlabel.prompts").iterdir() if p.name.endswith(".txt"))
+        raise UserError(f"no prompt template {version!r} (available: {', '.join(available)})")
+    return path.read_text(encoding="utf-8")
+
+
+def render(version: str, **fields: str) -> str:
+    try:
+        return load_template(version).format(**fields)
+    except KeyError as exc:
+        raise UserError(f"prompt template {version} needs a value for {exc}") from None

@@ -1,0 +1,207 @@
+import json
+
+import numpy as np
+import pytest
+
+import factories as f
+from physlabel.ingest import ingest
+from physlabel.labels import part_labels
+from physlabel.query.panels import compose_panels
+from physlabel.query.stage import QueryStage
+from physlabel.stages.runner import run_stage
+from physlabel.vlm.fake_server import FakeVLMServer
+from physlabel.vlm.schema import validate_part_answer
+from physlabel.workspace import Workspace
+
+VOCAB = ["wood", "steel", "rubber"]
+
+
+def _ws(tmp_path, n=3, views=3):
+    for i in range(n):
+        f.folder_object(tmp_path / "src", f"obj{i:02d}", views=views)
+    ingest(tmp_path / "src", tmp_path / "ws", progress=False)
+    ws = Workspace.open(tmp_path / "ws")
+    for o in ws.object_ids():
+        f.segment_record(ws, o)
+    return ws
+
+
+def _answers(ws):
+    return {o: r["answers"] for o, r in ws.iter_records("query")}
+
+
+def test_mock_answers_ground_truth_without_noise(tmp_path):
+    ws = _ws(tmp_path)
+    run_stage(ws, QueryStage(backend="mock", backend_options={"noise": 0.0, "low_confidence_rate": 0.0}), progress=False)
+    for object_id, answers in _answers(ws).items():
+        assert len(answers) == 6
+        for a in answers:
+            assert a["mock"] is True and a["status"] == "accepted"
+            assert a["material"] == f.GT_PARTS[str(a["part"])]["material"]
+            assert a["shore_scale"] == f.GT_PARTS[str(a["part"])]["shore_scale"]
+            assert a["shore_min"] <= f.GT_PARTS[str(a["part"])]["shore"] <= a["shore_max"]
+
+
+def test_mock_noise_gives_plausible_wrong_materials_deterministically(tmp_path):
+    ws = _ws(tmp_path, n=12, views=3)  # every view differs per object index only through the part map
+    stage = lambda: QueryStage(backend="mock", backend_options={"noise": 0.5, "seed": 3, "low_confidence_rate": 0.0})
+    run_stage(ws, stage(), progress=False)
+    first = _answers(ws)
+    answers = [a for v in first.values() for a in v]
+    wrong = [a for a in answers if a["material"] != f.GT_PARTS[str(a["part"])]["material"]]
+    assert 0 < len(wrong) < len(answers)
+    from physlabel.vlm.mock import LOOKALIKES
+    for a in wrong:
+        assert a["material"] in LOOKALIKES[f.GT_PARTS[str(a["part"])]["material"]]
+    run_stage(ws, stage(), force=True, progress=False)
+    assert _answers(ws) == {o: [{**a, "cached": True, "latency_s": 0.0, "attempts": 0} for a in v] for o, v in first.items()}
+
+
+def test_rerun_uses_the_cache_and_restart_repeats_no_call(tmp_path):
+    ws = _ws(tmp_path, n=2)
+    seen = []
+    answer = lambda body: (seen.append(1), json.dumps({"material": "wood", "shore_scale": "D", "shore_min": 50,
+                                                     "shore_max": 60, "confidence": 0.8}))[1]
+    with FakeVLMServer(answer_fn=answer) as server:
+        opts = {"url": server.url, "model": "m", "concurrency": 4}
+        run_stage(ws, QueryStage(backend="http", backend_options=opts), progress=False)
+        calls = len(server.requests)
+        assert calls > 0
+        # a run killed while obj01 was in flight: its record never got written
+        ws.remove_record("query", "obj01")
+        report = run_stage(ws, QueryStage(backend="http", backend_options=opts), progress=False)
+        assert report.counts["done"] == 1 and report.counts["skipped"] == 1
+        assert len(server.requests) == calls  # every finished call came from the cache
+    assert ws.read_report("query")["calls_cached"] > 0
+
+
+FAULTS = ["slow", "500", "429", "malformed", "wrong_material", "truncated", "hang"]
+
+
+def test_http_faults_end_with_a_status_for_every_part(tmp_path):
+    ws = _ws(tmp_path, n=2, views=2)  # 8 parts
+    faults = lambda i: FAULTS[i] if i < len(FAULTS) else None
+    with FakeVLMServer(faults=faults, slow_s=0.2, hang_s=1.5, retry_after="1") as server:
+        opts = {"url": server.url, "model": "m", "concurrency": 1, "read_timeout": 0.5, "backoff_base": 0.01,
+                "max_retries": 3}
+        stage = QueryStage(backend="http", backend_options=opts, answer_retries=2)
+        report = run_stage(ws, stage, progress=False)
+    assert report.counts["done"] == 2
+    answers = [a for v in _answers(ws).values() for a in v]
+    # transport faults are retried, malformed and wrong answers asked again: all end accepted
+    assert len(answers) == 8 and all(a["status"] == "accepted" for a in answers)
+    assert max(a["attempts"] for a in answers) <= (2 + 1) * (3 + 1)  # bounded
+    assert len(server.requests) > len(FAULTS)  # every injected fault was met and got past
+
+
+def test_invalid_answers_are_kept_not_coerced(tmp_path):
+    ws = _ws(tmp_path, n=1, views=1)
+    with FakeVLMServer(faults=lambda i: "wrong_material" if i == 0 else "malformed") as server:
+        opts = {"url": server.url, "model": "m", "concurrency": 1}
+        run_stage(ws, QueryStage(backend="http", backend_options=opts, answer_retries=0), progress=False)
+    answers = _answers(ws)["obj00"]
+    assert [a["status"] for a in answers] == ["invalid", "invalid"]
+    assert "unobtainium" in answers[0]["error"] and "not JSON" in answers[1]["error"]
+    assert part_labels(ws, "obj00", "raw") == {}
+
+
+def test_retries_are_bounded_and_failures_recorded(tmp_path):
+    ws = _ws(tmp_path, n=1, views=1)
+    with FakeVLMServer(faults=lambda i: "500") as server:
+        opts = {"url": server.url, "model": "m", "concurrency": 2, "max_retries": 2, "backoff_base": 0.01}
+        run_stage(ws, QueryStage(backend="http", backend_options=opts), progress=False)
+        assert len(server.requests) == 2 * 3
+    answers = _answers(ws)["obj00"]
+    assert all(a["status"] == "error" and a["error_kind"] == "http_5xx" for a in answers)
+    assert ws.read_report("query")["failures_by_kind"] == {"http_5xx": 2}
+
+
+def test_low_confidence_is_kept_and_excluded(tmp_path):
+    ws = _ws(tmp_path, n=1, views=1)
+    answer = lambda body: json.dumps({"material": "wood", "shore_scale": "D", "shore_min": 50, "shore_max": 60,
+                                      "confidence": 0.3})
+    with FakeVLMServer(answer_fn=answer) as server:
+        run_stage(ws, QueryStage(backend="http", backend_options={"url": server.url, "model": "m"}), progress=False)
+    assert {a["status"] for a in _answers(ws)["obj00"]} == {"low_confidence"}
+    assert part_labels(ws, "obj00", "raw") == {}
+
+
+def test_api_key_from_environment_is_sent_and_never_stored(tmp_path, monkeypatch):
+    ws = _ws(tmp_path, n=1, views=1)
+    monkeypatch.setenv("PHYSLABEL_API_KEY", "sk-secret-123")
+    with FakeVLMServer() as server:
+        run_stage(ws, QueryStage(backend="http", backend_options={"url": server.url, "model": "m"}), progress=False)
+        assert server.headers[0]["Authorization"] == "Bearer sk-secret-123"
+    for path in ws.root.rglob("*"):
+        if path.is_file():
+            assert b"sk-secret-123" not in path.read_bytes(), path
+
+
+@pytest.mark.parametrize("dialect", ["openai", "vllm", "llamacpp", "llama-cpp-python", "ollama"])
+def test_dialect_payloads(tmp_path, dialect):
+    ws = _ws(tmp_path, n=1, views=1)
+    with FakeVLMServer() as server:
+        opts = {"url": server.url + "/v1", "model": "m", "dialect": dialect}
+        run_stage(ws, QueryStage(backend="http", backend_options=opts), progress=False)
+        body = server.requests[0]
+    assert all(a["status"] == "accepted" for a in _answers(ws)["obj00"])
+    if dialect == "ollama":
+        assert body["format"]["properties"]["material"]["enum"] == ws.materials.names
+        assert isinstance(body["messages"][0]["images"][0], str) and body["options"]["temperature"] == 0
+        return
+    rf = body["response_format"]
+    assert body["temperature"] == 0
+    image = body["messages"][0]["content"][1]["image_url"]["url"]
+    assert image.startswith("data:image/jpeg;base64,")
+    if dialect == "llama-cpp-python":
+        assert rf["type"] == "json_object" and "minimum" not in rf["schema"]["properties"]["shore_min"]
+    elif dialect == "llamacpp":
+        assert rf["type"] == "json_schema" and "schema" in rf["json_schema"]
+    else:
+        assert rf["json_schema"]["strict"] is True
+
+
+def test_three_panels():
+    parts = np.zeros((f.H, f.W), np.int32)
+    parts[4:44, 4:44] = 1
+    parts[30:40, 30:40] = 2  # a small part: the close-up must be mostly this part
+    rgb = f.view_rgba(parts, 0)[:, :, :3]
+    image = compose_panels(rgb, parts, 2, panel=64)
+    assert image.shape == (64, 3 * 64 + 4, 3)
+    whole, highlighted, crop = image[:, :64], image[:, 66:130], image[:, 132:]
+    assert highlighted.mean() < whole.mean()  # the other part and the background are dimmed
+    assert (highlighted[..., 0] > 200).sum() > (highlighted[..., 1] > 200).sum()  # red outline
+    grey = np.array([120, 120, 130])
+    assert (np.abs(crop.astype(int) - grey).sum(axis=2) < 30).mean() > (np.abs(whole.astype(int) - grey).sum(axis=2) < 30).mean()
+
+
+@pytest.mark.parametrize("text,status,needle", [
+    ('{"material": "wood", "shore_scale": "D", "shore_min": 40, "shore_max": 60, "confidence": 0.9}', "accepted", None),
+    ('```json\n{"material": "wood", "shore_scale": "D", "shore_min": 40, "shore_max": 60, "confidence": 0.2}\n```', "low_confidence", None),
+    ('{"material": "oak", "shore_scale": "D", "shore_min": 40, "shore_max": 60, "confidence": 0.9}', "invalid", "vocabulary"),
+    ('{"material": "wood", "shore_scale": "B", "shore_min": 40, "shore_max": 60, "confidence": 0.9}', "invalid", "A or D"),
+    ('{"material": "wood", "shore_scale": "D", "shore_min": 40.5, "shore_max": 60, "confidence": 0.9}', "invalid", "integer"),
+    ('{"material": "wood", "shore_scale": "D", "shore_min": 70, "shore_max": 60, "confidence": 0.9}', "invalid", ">"),
+    ('{"material": "wood", "shore_scale": "D", "shore_min": 40, "shore_max": 160, "confidence": 0.9}', "invalid", "0-100"),
+    ('{"material": "wood", "shore_scale": "D", "shore_min": 40, "shore_max": 60, "confidence": 1.5}', "invalid", "0-1"),
+    ('{"material": "wood"}', "invalid", "missing"),
+    ('[1, 2]', "invalid", "object"),
+])
+def test_answer_validation(text, status, needle):
+    v = validate_part_answer(text, VOCAB, 0.5)
+    assert v.status == status
+    if needle:
+        assert needle in v.error
+
+
+def test_http_needs_url_and_model(cli_run, tmp_path):
+    ws = _ws(tmp_path, n=1, views=1)
+    result = cli_run("query", ws.root, "--backend", "http", ok=False)
+    assert result.exit_code == 2 and "--url" in result.output
+
+
+def test_query_cli_with_mock(cli_run, tmp_path):
+    ws = _ws(tmp_path, n=2, views=2)
+    result = cli_run("query", ws.root, "--noise", "0.2", "-q", "--save-panels")
+    assert "calls made" in result.output
+    assert len(list((ws.root / "objects" / "obj00" / "query").glob("*.jpg"))) == 4
