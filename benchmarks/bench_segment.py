@@ -1,0 +1,56 @@
+"""Seconds per view of the classical segmenter (foreground + backend + post-processing).
+
+    .venv/bin/python benchmarks/bench_segment.py [--size 512] [--views 8] [CORPUS]
+
+Without CORPUS it renders `physlabel synth` views of the given size into a temp folder.
+Runs on one core (cv2.setNumThreads(1), torch not imported).
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from physlabel.imageio import load_image
+from physlabel.segment.classical import segment_classical
+from physlabel.segment.postprocess import clean_part_map
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("corpus", nargs="?")
+    ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--views", type=int, default=8)
+    a = ap.parse_args()
+    cv2.setNumThreads(1)
+    corpus = a.corpus
+    if corpus is None:
+        corpus = tempfile.mkdtemp(prefix="bench_segment_")
+        subprocess.run([sys.executable, "-m", "physlabel.cli.main", "synth", corpus, "--objects", "4",
+                        "--views", str(max(1, a.views // 4)), "--size", str(a.size)], check=True,
+                       stdout=subprocess.DEVNULL)
+    files = sorted(glob.glob(str(Path(corpus) / "*" / "*.png")))[: a.views]
+    times = []
+    for p in files:
+        img = load_image(p)
+        fg = img.alpha > 0 if img.alpha is not None else np.ones(img.rgb.shape[:2], bool)
+        name = Path(p).stem
+        dpath = Path(p).parent / "depth" / f"{name}.npy"
+        depth = np.load(dpath) if dpath.is_file() else None
+        t0 = time.perf_counter()
+        raw, scores = segment_classical(img.rgb, fg, depth)
+        clean_part_map(raw, fg, scores=scores)
+        times.append(time.perf_counter() - t0)
+    print(f"classical: {np.mean(times):.3f} s/view (median {np.median(times):.3f}, max {np.max(times):.3f}) "
+          f"over {len(times)} views of {a.size}x{a.size}, 1 thread")
+
+
+if __name__ == "__main__":
+    main()

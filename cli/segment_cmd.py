@@ -1,0 +1,55 @@
+"""`physlabel segment WS`: part masks of every view (docs/segment.md)."""
+from __future__ import annotations
+
+import click
+
+from physlabel.cli.common import force_option, print_report, quiet_option, workers_option
+
+
+@click.command("segment")
+@click.argument("ws", type=click.Path(file_okay=False))
+@click.option("--backend", type=click.Choice(["sam2", "classical"]), default=None,
+              help="Segmenter; default: sam2 when --model is given, else classical (weight-free).")
+@click.option("--model", default=None, metavar="PATH_OR_HUB_ID",
+              help="SAM2 weights: a local folder or a hub id already in the local Hugging Face cache "
+                   "(never downloaded).")
+@click.option("--points-per-side", type=click.IntRange(1), default=32, show_default=True, help="sam2: point grid per side.")
+@click.option("--points-per-batch", type=click.IntRange(1), default=64, show_default=True, help="sam2: prompts per forward pass.")
+@click.option("--iou-thresh", type=click.FloatRange(0, 1), default=0.88, show_default=True, help="sam2: predicted-IoU threshold.")
+@click.option("--stability-thresh", type=click.FloatRange(0, 1), default=0.95, show_default=True, help="sam2: stability-score threshold.")
+@click.option("--device", default="auto", show_default=True, help="sam2: torch device (auto = cuda when present).")
+@click.option("--superpixels", type=click.IntRange(4), default=400, show_default=True, help="classical: watershed seeds per view.")
+@click.option("--merge-threshold", type=click.FloatRange(0), default=9.0, show_default=True,
+              help="classical: merge cost (about a Lab distance) where merging stops; higher = fewer parts.")
+@click.option("--no-depth", is_flag=True, help="classical: ignore depth maps.")
+@click.option("--min-part-area", type=click.FloatRange(0, 1), default=0.004, show_default=True,
+              help="Parts smaller than this fraction of the foreground are absorbed by neighbours.")
+@click.option("--max-parts", type=click.IntRange(1, 65535), default=32, show_default=True, help="Cap on parts per view.")
+@click.option("--preview", is_flag=True, help="Also write objects/<id>/segment/preview.png (parts coloured and numbered).")
+@force_option
+@workers_option
+@quiet_option
+def segment(ws, backend, model, points_per_side, points_per_batch, iou_thresh, stability_thresh, device,
+            superpixels, merge_threshold, no_depth, min_part_area, max_parts, preview, force, workers, quiet):
+    """Write non-overlapping part maps of every view to WS/objects/<id>/segment/.
+
+    Foreground from the view's mask (alpha or mask file), else estimated from the light
+    backdrop; parts from SAM2 automatic masks or the classical superpixel-merging
+    segmenter; shared clean-up (no overlaps, fragments and slivers absorbed, holes
+    filled, at most --max-parts). Bad views are recorded with their reason.
+    """
+    from physlabel.segment.classical import ClassicalConfig
+    from physlabel.segment.postprocess import PostConfig
+    from physlabel.segment.sam2 import Sam2Config
+    from physlabel.segment.stage import SegmentConfig, segment as segment_ws
+    from physlabel.workspace import Workspace
+
+    cfg = SegmentConfig(
+        backend=backend,
+        classical=ClassicalConfig(superpixels=superpixels, threshold=merge_threshold),
+        sam2=Sam2Config(model=model, points_per_side=points_per_side, points_per_batch=points_per_batch,
+                        pred_iou_thresh=iou_thresh, stability_score_thresh=stability_thresh, device=device),
+        post=PostConfig(min_part_area=min_part_area, max_parts=max_parts),
+        use_depth=not no_depth, preview=preview)
+    report = segment_ws(Workspace.open(ws), cfg, force=force, workers=workers, progress=not quiet)
+    print_report(report)

@@ -1,0 +1,127 @@
+"""SegmentStage: per object, per view: foreground, backend, post-processing, files, record."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from physlabel.errors import ItemError, UserError
+from physlabel.fsutil import atomic_write_bytes
+from physlabel.imageio import load_depth, load_mask, read_rgb, write_label_png
+from physlabel.segment.classical import ClassicalConfig, segment_classical
+from physlabel.segment.foreground import estimate_foreground, fill_holes
+from physlabel.segment.postprocess import PostConfig, clean_part_map
+from physlabel.segment.sam2 import Sam2Config
+from physlabel.workspace import Workspace
+
+BACKENDS = ("classical", "sam2")
+
+
+@dataclass(frozen=True)
+class SegmentConfig:
+    backend: str | None = None  # None: sam2 when a model is given, else classical
+    classical: ClassicalConfig = field(default_factory=ClassicalConfig)
+    sam2: Sam2Config = field(default_factory=Sam2Config)
+    post: PostConfig = field(default_factory=PostConfig)
+    use_depth: bool = True
+    preview: bool = False
+
+    @property
+    def effective_backend(self) -> str:
+        backend = self.backend or ("sam2" if self.sam2.model else "classical")
+        if backend not in BACKENDS:
+            raise UserError(f"unknown segment backend {backend!r} (choose from {', '.join(BACKENDS)})")
+        return backend
+
+
+_BACKEND_CACHE: dict[Any, Any] = {}  # one model per process (workers build their own)
+
+
+def get_backend(cfg: SegmentConfig):
+    backend = cfg.effective_backend
+    if backend == "classical":
+        return lambda rgb, fg, depth=None: segment_classical(rgb, fg, depth, cfg.classical)
+    key = (backend, cfg.sam2)
+    if key not in _BACKEND_CACHE:
+        from physlabel.segment.sam2 import Sam2Backend
+
+        _BACKEND_CACHE[key] = Sam2Backend(cfg.sam2)
+    return _BACKEND_CACHE[key]
+
+
+def view_foreground(ws: Workspace, object_id: str, view: dict, rgb: np.ndarray) -> tuple[np.ndarray, str]:
+    size = (rgb.shape[1], rgb.shape[0])
+    if view.get("mask"):
+        return load_mask(ws.object_file(object_id, view["mask"]), size), "mask"
+    return estimate_foreground(rgb), "estimated"
+
+
+def segment_view(ws: Workspace, object_id: str, view: dict, cfg: SegmentConfig, backend) -> tuple[dict, np.ndarray, np.ndarray]:
+    name = view["name"]
+    try:
+        rgb = read_rgb(ws.object_file(object_id, view["image"]))
+    except OSError as exc:
+        raise ItemError(f"image of view {name} is unreadable ({exc.strerror or exc})") from None
+    except ItemError as exc:
+        raise ItemError(f"image of view {name} is unreadable ({exc})") from None
+    if float(rgb.reshape(-1, 3).std(0).max()) < 1.0:
+        raise ItemError("the image is a single colour (nothing to segment)")
+    fg, fg_source = view_foreground(ws, object_id, view, rgb)
+    if not fg.any():
+        raise ItemError(f"empty foreground ({fg_source})")
+    depth = None
+    if cfg.use_depth and view.get("depth"):
+        depth = load_depth(ws.object_file(object_id, view["depth"]), (rgb.shape[1], rgb.shape[0]))
+    raw, scores = backend(rgb, fg, depth)
+    parts, info = clean_part_map(raw, fg, cfg.post, scores)
+    folder = ws.object_dir(object_id) / "segment"
+    atomic_write_bytes(folder / f"{name}.parts.png", write_label_png(parts))
+    atomic_write_bytes(folder / f"{name}.fg.png", write_label_png(fg.astype(np.uint8) * 255))
+    entry = {"status": "ok", "parts": f"segment/{name}.parts.png", "foreground": f"segment/{name}.fg.png",
+             "foreground_source": fg_source, "info": info}
+    return entry, rgb, parts
+
+
+@dataclass(frozen=True)
+class SegmentStage:
+    cfg: SegmentConfig = field(default_factory=SegmentConfig)
+    name: str = "segment"
+    upstream: str = "ingest"
+
+    def config(self) -> dict[str, Any]:
+        backend = self.cfg.effective_backend
+        out: dict[str, Any] = {"backend": backend, "post": asdict(self.cfg.post), "use_depth": self.cfg.use_depth}
+        out[backend] = asdict(self.cfg.classical if backend == "classical" else self.cfg.sam2)
+        return out
+
+    def process(self, ws: Workspace, object_id: str) -> dict[str, Any]:
+        record = ws.object_record(object_id)
+        backend = get_backend(self.cfg)
+        views: dict[str, dict] = {}
+        previews = []
+        for view in record.get("views", []):
+            try:
+                entry, rgb, parts = segment_view(ws, object_id, view, self.cfg, backend)
+                previews.append((view["name"], rgb, parts))
+            except ItemError as exc:
+                entry = {"status": "failed", "reason": str(exc)}
+            views[view["name"]] = entry
+        if not previews:
+            reasons = sorted({v["reason"] for v in views.values()})
+            raise ItemError(f"all {len(views)} views failed: {'; '.join(reasons)[:200]}" if views else "object has no views")
+        if self.cfg.preview:
+            from physlabel.segment.preview import write_preview
+
+            write_preview(ws.object_dir(object_id) / "segment" / "preview.png", previews)
+        cfg = self.config()
+        return {"views": views, "backend": cfg["backend"], "params": cfg}
+
+
+def segment(ws: Workspace, cfg: SegmentConfig = SegmentConfig(), *, force: bool = False, workers: int = 1,
+            progress: bool = True):
+    from physlabel.stages.runner import run_stage
+
+    if cfg.effective_backend == "sam2":
+        get_backend(cfg)  # a missing model is a UserError before any object is touched
+    return run_stage(ws, SegmentStage(cfg), force=force, workers=workers, progress=progress)

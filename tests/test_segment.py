@@ -1,0 +1,182 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+import factories as f
+from physlabel.errors import ItemError, UserError
+from physlabel.imageio import read_label_png
+from physlabel.ingest import ingest
+from physlabel.score import score_segmentation
+from physlabel.segment.foreground import estimate_foreground
+from physlabel.segment.postprocess import PostConfig, clean_part_map, masks_to_labels
+from physlabel.segment.sam2 import Sam2Config
+from physlabel.segment.stage import SegmentConfig, SegmentStage, segment
+from physlabel.workspace import Workspace
+
+
+def _workspace(tmp_path, n=2, views=3, **kw):
+    for i in range(n):
+        f.folder_object(tmp_path / "src", f"obj{i:02d}", views=views, **kw)
+    ingest(tmp_path / "src", tmp_path / "ws", progress=False)
+    return Workspace.open(tmp_path / "ws")
+
+
+def _best_ious(gt, pred):
+    out = []
+    for g in (1, 2):
+        m = gt == g
+        out.append(max(((pred == p) & m).sum() / ((pred == p) | m).sum() for p in np.unique(pred[m]) if p > 0))
+    return out
+
+
+def test_classical_splits_parts_inside_foreground(tmp_path):
+    ws = _workspace(tmp_path)
+    report = segment(ws, SegmentConfig(preview=True), progress=False)
+    assert report.counts["done"] == 2
+    for o in ws.object_ids():
+        rec = ws.read_record("segment", o)
+        assert rec["backend"] == "classical" and rec["config"]["backend"] == "classical"
+        assert (ws.object_dir(o) / "segment" / "preview.png").is_file()
+        for v, entry in rec["views"].items():
+            assert entry["status"] == "ok"
+            parts = read_label_png(ws.object_file(o, entry["parts"]))
+            fg = read_label_png(ws.object_file(o, entry["foreground"])) > 0
+            gt = f.part_map(int(v))
+            assert ((parts > 0) == fg).all()  # every fg pixel in exactly one part, none outside
+            assert (fg == (gt > 0)).all()
+            assert min(_best_ious(gt, parts)) > 0.85
+            ids = [i["id"] for i in entry["info"]]
+            assert ids == list(range(1, parts.max() + 1))
+            for i in entry["info"]:
+                assert i["area"] == int((parts == i["id"]).sum())
+                x0, y0, x1, y1 = i["bbox"]
+                assert not ((parts == i["id"]) & ~np.pad(np.ones((y1 - y0, x1 - x0), bool), ((y0, parts.shape[0] - y1), (x0, parts.shape[1] - x1)))).any()
+    score = score_segmentation(ws)
+    assert score["views"] == 6 and score["mean_best_iou"] > 0.85
+    # a rerun skips finished objects
+    assert segment(ws, progress=False).counts["skipped"] == 2
+
+
+def test_postprocess_resolves_overlaps_and_fragments():
+    fg = np.zeros((60, 60), bool)
+    fg[5:55, 5:55] = True
+    whole = fg.copy()
+    half = np.zeros_like(fg)
+    half[5:55, 30:55] = True
+    speck = np.zeros_like(fg)
+    speck[10:12, 10:12] = True
+    labels, scores = masks_to_labels([whole, half, speck], [0.9, 0.8, 0.99], fg)
+    labels[20:23, 20:23] = 0  # a hole
+    parts, info = clean_part_map(labels, fg, PostConfig(min_part_area=0.01, max_parts=8), scores)
+    assert set(np.unique(parts)) == {0, 1, 2}
+    assert ((parts > 0) == fg).all()
+    assert (parts[5:55, 31:55] == parts[30, 40]).all() and parts[10, 10] == parts[20, 20] != parts[30, 40]
+    assert [i["area"] for i in info] == sorted([i["area"] for i in info], reverse=True)
+    capped, _ = clean_part_map(labels, fg, PostConfig(max_parts=1), scores)
+    assert set(np.unique(capped)) == {0, 1}
+
+
+def test_foreground_estimated_without_alpha(tmp_path):
+    parts = np.zeros((96, 96), np.uint16)
+    parts[20:76, 24:72] = 1
+    parts[20:76, 48:72] = 2
+    rgba = cv2.resize(f.view_rgba(np.zeros((48, 48), np.uint16), 0), (96, 96))  # noisy light backdrop
+    rgb = rgba[:, :, :3].copy()
+    rgb[parts == 1] = (150, 60, 40)
+    rgb[parts == 2] = (40, 70, 150)
+    src = tmp_path / "src" / "jpg"
+    src.mkdir(parents=True)
+    cv2.imwrite(str(src / "000.jpg"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    fg = estimate_foreground(cv2.cvtColor(cv2.imread(str(src / "000.jpg")), cv2.COLOR_BGR2RGB))
+    iou = (fg & (parts > 0)).sum() / (fg | (parts > 0)).sum()
+    assert iou > 0.95
+    ingest(tmp_path / "src", tmp_path / "ws", progress=False)
+    ws = Workspace.open(tmp_path / "ws")
+    assert ws.object_record("jpg")["views"][0]["mask"] is None
+    segment(ws, progress=False)
+    entry = ws.read_record("segment", "jpg")["views"]["000"]
+    assert entry["status"] == "ok" and entry["foreground_source"] == "estimated"
+    pred = read_label_png(ws.object_file("jpg", entry["parts"]))
+    assert min(_best_ious(parts, pred)) > 0.85
+
+
+def test_bad_views_recorded_and_all_bad_fails(tmp_path):
+    ws = _workspace(tmp_path, n=2, views=3)
+    o = ws.object_ids()[0]
+    rec = ws.object_record(o)
+    ws.object_file(o, rec["views"][0]["image"]).write_bytes(b"garbage")
+    flat = np.full((48, 48, 3), 200, np.uint8)
+    ok, buf = cv2.imencode(".png", flat)
+    ws.object_file(o, rec["views"][1]["image"]).write_bytes(buf.tobytes())
+    segment(ws, progress=False)
+    views = ws.read_record("segment", o)["views"]
+    assert views["000"]["status"] == "failed" and "unreadable" in views["000"]["reason"]
+    assert views["001"]["status"] == "failed" and "single colour" in views["001"]["reason"]
+    assert views["002"]["status"] == "ok"
+    # empty foreground, and an object whose views all fail
+    o2 = ws.object_ids()[1]
+    for view in ws.object_record(o2)["views"]:
+        cv2.imwrite(str(ws.object_file(o2, view["mask"])), np.zeros((48, 48), np.uint8))
+    with pytest.raises(ItemError, match="all 3 views failed: empty foreground"):
+        SegmentStage().process(ws, o2)
+
+
+def test_missing_sam2_model_is_a_user_error(tmp_path):
+    ws = _workspace(tmp_path, n=1, views=1)
+    with pytest.raises(UserError, match="--model"):
+        segment(ws, SegmentConfig(backend="sam2"), progress=False)
+    with pytest.raises(UserError, match="local"):
+        segment(ws, SegmentConfig(sam2=Sam2Config(model=str(tmp_path / "nope"))), progress=False)
+    with pytest.raises(UserError, match="not available locally"):
+        segment(ws, SegmentConfig(sam2=Sam2Config(model="nobody/no-such-sam2-model")), progress=False)
+
+
+def test_sam2_tiny_random_model_end_to_end(tmp_path, monkeypatch):
+    transformers = pytest.importorskip("transformers")
+    if not hasattr(transformers, "Sam2Model"):
+        pytest.skip("transformers has no SAM2")
+    pytest.importorskip("torchvision")
+    from transformers import Sam2Config as HFConfig, Sam2ImageProcessor, Sam2Model, Sam2Processor
+    from transformers.models.sam2.configuration_sam2 import (Sam2HieraDetConfig, Sam2MaskDecoderConfig,
+                                                             Sam2PromptEncoderConfig, Sam2VisionConfig)
+    import torch
+
+    torch.manual_seed(0)
+    backbone = Sam2HieraDetConfig(hidden_size=12, image_size=128, embed_dim_per_stage=[12, 24, 48, 96],
+                                  blocks_per_stage=[1, 2, 7, 2], num_attention_heads_per_stage=[1, 1, 1, 1])
+    vision = Sam2VisionConfig(backbone_config=backbone, backbone_channel_list=[96, 48, 24, 12],
+                              backbone_feature_sizes=[[32, 32], [16, 16], [8, 8]], fpn_hidden_size=32)
+    config = HFConfig(vision_config=vision, prompt_encoder_config=Sam2PromptEncoderConfig(hidden_size=32, image_size=128),
+                      mask_decoder_config=Sam2MaskDecoderConfig(hidden_size=32))
+    model_dir = tmp_path / "tiny-sam2"
+    Sam2Model(config).save_pretrained(model_dir)
+    Sam2Processor(image_processor=Sam2ImageProcessor(size={"height": 128, "width": 128},
+                                                     mask_size={"height": 32, "width": 32})).save_pretrained(model_dir)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    ws = _workspace(tmp_path, n=1, views=2)
+    cfg = SegmentConfig(sam2=Sam2Config(model=str(model_dir), points_per_side=4, points_per_batch=16,
+                                        pred_iou_thresh=0.0, stability_score_thresh=0.0, device="cpu"))
+    report = segment(ws, cfg, progress=False)
+    assert report.counts["done"] == 1, report.summary()
+    rec = ws.read_record("segment", ws.object_ids()[0])
+    assert rec["backend"] == "sam2" and rec["config"]["sam2"]["points_per_side"] == 4
+    for entry in rec["views"].values():
+        assert entry["status"] == "ok"
+        parts = read_label_png(ws.object_file(ws.object_ids()[0], entry["parts"]))
+        fg = read_label_png(ws.object_file(ws.object_ids()[0], entry["foreground"])) > 0
+        assert ((parts > 0) == fg).all() and parts.max() >= 1 and len(entry["info"]) == parts.max()
+
+
+def test_cli_segment(tmp_path):
+    from click.testing import CliRunner
+
+    from physlabel.cli.segment_cmd import segment as cmd
+
+    ws = _workspace(tmp_path, n=1, views=2)
+    result = CliRunner().invoke(cmd, [str(ws.root), "-q", "--max-parts", "4", "--preview"])
+    assert result.exit_code == 0, result.output
+    assert "segment: 1 done" in result.output
+    rec = json.loads((ws.object_dir(ws.object_ids()[0]) / "segment.json").read_text())
+    assert rec["config"]["post"]["max_parts"] == 4
