@@ -139,9 +139,49 @@ def score_maps(ws: Workspace) -> dict[str, Any] | None:
             "aggregation": "plain mean over ground-truth foreground pixels that carry a label; shore on the 0-200 axis"}
 
 
+def score_correspondence(ws: Workspace) -> dict[str, Any] | None:
+    """Tracks against ground-truth part ids: pairwise precision and recall over (view, part)
+    members, each member's true id being the ground-truth part covering most of it."""
+    tp = fp = fn = 0
+    objects = 0
+    for object_id in ws.object_ids():
+        record, refine = ws.object_record(object_id), ws.read_record("refine", object_id)
+        if not refine or not record.get("gt"):
+            continue
+        truth: dict[tuple[str, int], int] = {}
+        for view in record["views"]:
+            if not view.get("gt_parts"):
+                continue
+            try:
+                _, pred = view_part_map(ws, object_id, view, "raw")
+            except ItemError:
+                continue
+            gt = read_label_png(ws.object_file(object_id, view["gt_parts"]))
+            ids = {int(g): str(int(g)) for g in np.unique(gt) if g > 0}
+            for p, g in majority_gt_material(gt, pred, ids).items():
+                truth[(view["name"], p)] = int(g)
+        track = {(m[0], int(m[1])): t["track"] for t in refine.get("tracks", []) for m in t["members"]}
+        members = [m for m in track if m in truth]
+        objects += 1
+        for i, a in enumerate(members):
+            for b in members[i + 1:]:
+                if a[0] == b[0]:
+                    continue  # pairs within one view are never in one track by construction
+                same_track, same_part = track[a] == track[b], truth[a] == truth[b]
+                tp += same_track and same_part
+                fp += same_track and not same_part
+                fn += same_part and not same_track
+    if not objects:
+        return None
+    return {"objects": objects, "pair_precision": tp / (tp + fp) if tp + fp else None,
+            "pair_recall": tp / (tp + fn) if tp + fn else None,
+            "aggregation": "pairs of (view, part) across views, all objects pooled"}
+
+
 SCORERS: list[tuple[str, Callable[[Workspace], dict[str, Any] | None]]] = [
     ("segmentation", score_segmentation),
     ("materials", score_materials),
+    ("correspondence", score_correspondence),
     ("maps", score_maps),
 ]
 

@@ -1,0 +1,44 @@
+"""`physlabel refine WS`."""
+from __future__ import annotations
+
+import click
+
+from physlabel.refine.stage import RefineStage
+from physlabel.stages.runner import run_stage
+from physlabel.workspace import Workspace
+
+from physlabel.cli.common import force_option, print_report, quiet_option, workers_option
+from physlabel.cli.vlm_options import backend_options, vlm_options
+
+
+@click.command("refine")
+@click.argument("ws", type=click.Path(file_okay=False))
+@vlm_options
+@click.option("--refine-noise", type=click.FloatRange(0, 1), default=0.05, show_default=True,
+              help="mock: probability that the composite misses a wrong label.")
+@click.option("--tile-size", type=click.IntRange(64), default=320, show_default=True, help="Pixels per view tile.")
+@click.option("--no-composite", is_flag=True, help="Skip the composite call: correspondence and vote only.")
+@click.option("--prompt-version", default="refine_v1", show_default=True, help="Template in prompts/.")
+@click.option("--preview", is_flag=True, help="Write objects/<id>/refine/composite.jpg and result.png.")
+@force_option
+@workers_option
+@quiet_option
+def refine(ws, backend, url, model, dialect, api_key_env, concurrency, rps, connect_timeout, read_timeout,
+           max_retries, device, noise, seed, refine_noise, tile_size, no_composite, prompt_version, preview,
+           force, workers, quiet):
+    """Give each physical part one material in all views.
+
+    Groups (view, part) pairs into tracks (geometrically with depth and cameras, else by
+    appearance), asks the model to correct inconsistent parts on a composite of all views,
+    then takes a majority vote per track. Single-view objects, parts seen once and objects
+    whose composite call fails keep their raw labels, marked as not refined.
+    """
+    workspace = Workspace.open(ws)
+    options = backend_options(backend, url, model, dialect, api_key_env, concurrency, rps, connect_timeout,
+                              read_timeout, max_retries, device, noise, seed, table=workspace.materials)
+    if backend == "mock":
+        options["refine_noise"] = refine_noise
+        click.echo("refine: mock backend - corrections come from ground truth, not a model", err=True)
+    stage = RefineStage(backend=backend, backend_options=options, tile_size=tile_size, composite=not no_composite,
+                        prompt_version=prompt_version, preview=preview)
+    print_report(run_stage(workspace, stage, force=force, workers=workers, progress=not quiet))

@@ -1,0 +1,128 @@
+"""Refine: cross-view correspondence, composite correction and majority vote per physical part."""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from physlabel.errors import ItemError, UserError
+from physlabel.fsutil import atomic_write_bytes
+from physlabel.imageio import read_label_png, read_rgb
+from physlabel.labels import ACCEPTED
+from physlabel.query.panels import encode
+from physlabel.query.stage import VLMStage
+from physlabel.refine.composite import build_composite, parse_corrections, refine_schema
+from physlabel.refine.correspondence import ViewParts, build_tracks
+from physlabel.refine.vote import vote
+from physlabel.vlm.base import VLMRequest
+from physlabel.vlm.prompts import render
+from physlabel.workspace import Workspace
+
+
+class RefineStage(VLMStage):
+    name = "refine"
+    upstream = "query"
+
+    def __init__(self, *, tile_size: int = 320, prompt_version: str = "refine_v1", preview: bool = False,
+                 composite: bool = True, **kw: Any):
+        if tile_size < 64:
+            raise UserError("--tile-size must be at least 64 pixels")
+        self.prompt_version = prompt_version
+        render(prompt_version, vocabulary="", labels="")  # the template must exist
+        self.tile_size, self.preview, self.composite = tile_size, preview, composite
+        super().__init__(**kw)
+
+    @property
+    def object_threads(self) -> int:
+        return max(1, self.client.backend.concurrency)  # one composite call per object
+
+    def config(self) -> dict[str, Any]:
+        return {**self.backend_config(), "tile_size": self.tile_size, "composite": self.composite}
+
+    def _views(self, ws: Workspace, object_id: str) -> list[ViewParts]:
+        record = ws.object_record(object_id)
+        segment = ws.read_record("segment", object_id) or {}
+        views = []
+        for view in record["views"]:
+            seg = segment.get("views", {}).get(view["name"])
+            if not seg or seg.get("status") != "ok":
+                continue
+            depth = np.load(ws.object_file(object_id, view["depth"]), allow_pickle=False) if view.get("depth") else None
+            views.append(ViewParts(
+                name=view["name"], parts=read_label_png(ws.object_file(object_id, seg["parts"])),
+                rgb=read_rgb(ws.object_file(object_id, view["image"])), depth=depth,
+                K=np.asarray(view["K"], np.float64) if view.get("K") else None,
+                c2w=np.asarray(view["c2w"], np.float64) if view.get("c2w") else None))
+        return views
+
+    def process(self, ws: Workspace, object_id: str) -> dict[str, Any]:
+        query = ws.read_record("query", object_id) or {}
+        raw = {(a["view"], int(a["part"])): a for a in query.get("answers", []) if a.get("status") == ACCEPTED}
+        views = self._views(ws, object_id)
+        if not views:
+            raise ItemError("no segmented views")
+        tracks = build_tracks(views)
+        corrections, composite_info = {}, {"status": "skipped", "reason": "single view"}
+        if len(views) > 1:
+            if self.composite:
+                corrections, composite_info = self._correct(ws, object_id, views, raw)
+            else:
+                composite_info = {"status": "disabled"}
+        # A failed composite call leaves the raw labels (marked not refined); disabled = vote only.
+        refined = len(views) > 1 and composite_info["status"] in ("ok", "disabled")
+        labels, summaries = vote(tracks.members, raw, corrections, ws.materials, refined=refined)
+        if self.preview:
+            self._write_preview(ws, object_id, views, labels)
+        return {"labels": labels, "tracks": summaries, "correspondence": {"method": tracks.method,
+                "edges": tracks.edges[:500]}, "composite": composite_info,
+                "mock": self.client.backend.name == "mock"}
+
+    def _correct(self, ws: Workspace, object_id: str, views: list[ViewParts], raw: dict) -> tuple[dict, dict]:
+        client = self.client_for(ws)
+        comp = build_composite(views, tile=self.tile_size)
+        tag_of = {name: tag for tag, name in comp.tags.items()}
+        vocabulary = ws.materials.names
+        lines = [f"{tag_of[v]}.P{p}: {a['material']} (confidence {a['confidence']:.2f})" for (v, p), a in sorted(raw.items())]
+        prompt = render(self.prompt_version, vocabulary="\n".join(f"- {m}" for m in vocabulary),
+                        labels="\n".join(lines) or "(none)")
+        data, mime = encode(comp.image, "jpeg")
+        if self.preview:
+            atomic_write_bytes(ws.object_dir(object_id) / "refine" / "composite.jpg", data)
+        parts_of = {v.name: set(v.part_ids()) for v in views}
+        request = VLMRequest(images=[data], mime=mime, prompt=prompt, schema=refine_schema(vocabulary, list(comp.tags)),
+                             task="refine", hints=self._hints(ws, object_id, views, raw))
+        result = client.ask(request, lambda text: parse_corrections(text, comp.tags, parts_of, vocabulary)[0] is not None)
+        info: dict[str, Any] = {"cached": result.cached, "attempts": result.attempts, "latency_s": round(result.latency_s, 4)}
+        if result.text is None:
+            return {}, {**info, "status": "failed", "error_kind": result.error_kind, "reason": result.error}
+        good, dropped = parse_corrections(result.text, comp.tags, parts_of, vocabulary)
+        if good is None:
+            return {}, {**info, "status": "failed", "error_kind": "invalid_answer", "reason": dropped[0], "raw": result.text[:500]}
+        return ({(c["view"], c["part"]): c["material"] for c in good},
+                {**info, "status": "ok", "corrections": good, "dropped": dropped})
+
+    def _hints(self, ws: Workspace, object_id: str, views: list[ViewParts], raw: dict) -> dict[str, Any]:
+        """Ground truth for the mock backend only (never sent to a real model)."""
+        if self.client.backend.name != "mock":
+            return {}
+        from physlabel.labels import majority_gt_material
+        record = ws.object_record(object_id)
+        gt_parts = (record.get("gt") or {}).get("parts")
+        truth: dict[tuple[str, int], str] = {}
+        if gt_parts:
+            by_name = {v["name"]: v for v in record["views"]}
+            materials = {int(k): v["material"] for k, v in gt_parts.items()}
+            for view in views:
+                entry = by_name[view.name]
+                if entry.get("gt_parts"):
+                    gt = read_label_png(ws.object_file(object_id, entry["gt_parts"]))
+                    for p, m in majority_gt_material(gt, view.parts, materials).items():
+                        truth[(view.name, p)] = m
+        tag_of = {v.name: f"V{k}" for k, v in enumerate(views)}
+        return {"key": object_id, "labels": [{"view": tag_of[v], "part": p, "material": a["material"],
+                                              "truth": truth.get((v, p))} for (v, p), a in sorted(raw.items())]}
+
+    def _write_preview(self, ws: Workspace, object_id: str, views: list[ViewParts], labels: list[dict]) -> None:
+        text = {(l["view"], l["part"]): ("*" if l["refined"] else "") + l["material"] for l in labels}
+        data, _ = encode(build_composite(views, tile=self.tile_size, labels=text).image, "png")
+        atomic_write_bytes(ws.object_dir(object_id) / "refine" / "result.png", data)

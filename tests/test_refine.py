@@ -1,0 +1,133 @@
+import json
+
+import pytest
+
+import factories as f
+from physlabel.ingest import ingest
+from physlabel.material_table import load_table
+from physlabel.query.stage import QueryStage
+from physlabel.refine.composite import parse_corrections
+from physlabel.refine.stage import RefineStage
+from physlabel.refine.vote import vote
+from physlabel.score import score_correspondence, score_materials
+from physlabel.stages.runner import run_stage
+from physlabel.synth import synthesize
+from physlabel.vlm.fake_server import FakeVLMServer
+from physlabel.workspace import Workspace
+
+
+@pytest.fixture(scope="module")
+def synth_src(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "src"
+    synthesize(out, objects=6, views=5, size=96, seed=11, progress=False)
+    return out
+
+
+def _ws(src, dest, *, cameras=True):
+    if not cameras:
+        for cams in src.glob("*/cameras.json"):
+            cams.rename(cams.with_suffix(".hidden"))
+    try:
+        ingest(src, dest, progress=False)
+    finally:
+        for cams in src.glob("*/cameras.hidden"):
+            cams.rename(cams.with_suffix(".json"))
+    ws = Workspace.open(dest)
+    for o in ws.object_ids():
+        f.segment_record(ws, o)  # ground-truth part maps as the segmentation
+    return ws
+
+
+def test_geometric_tracks_follow_the_physical_parts(synth_src, tmp_path):
+    ws = _ws(synth_src, tmp_path / "ws")
+    run_stage(ws, QueryStage(backend="mock", backend_options={"noise": 0.0}), progress=False)
+    run_stage(ws, RefineStage(backend="mock", composite=False), progress=False)
+    rec = ws.read_record("refine", ws.object_ids()[0])
+    assert rec["correspondence"]["method"] == "geometric"
+    corr = score_correspondence(ws)
+    assert corr["pair_precision"] > 0.97 and corr["pair_recall"] > 0.85
+
+
+def test_appearance_tracks_without_cameras(synth_src, tmp_path):
+    ws = _ws(synth_src, tmp_path / "ws", cameras=False)
+    run_stage(ws, QueryStage(backend="mock", backend_options={"noise": 0.0}), progress=False)
+    run_stage(ws, RefineStage(backend="mock", composite=False), progress=False)
+    assert ws.read_record("refine", ws.object_ids()[0])["correspondence"]["method"] == "appearance"
+    corr = score_correspondence(ws)
+    assert corr["pair_precision"] > 0.6 and corr["pair_recall"] > 0.3
+
+
+def test_refinement_repairs_noisy_labels(synth_src, tmp_path):
+    ws = _ws(synth_src, tmp_path / "ws")
+    run_stage(ws, QueryStage(backend="mock", backend_options={"noise": 0.3, "seed": 5}), progress=False)
+    run_stage(ws, RefineStage(backend="mock", backend_options={"refine_noise": 0.05}, preview=True), progress=False)
+    acc = score_materials(ws)
+    assert acc["raw"]["accuracy"] < 0.85
+    assert acc["refined"]["accuracy"] >= 0.95
+    o = ws.object_ids()[0]
+    rec = ws.read_record("refine", o)
+    assert rec["composite"]["status"] == "ok" and rec["mock"] is True
+    assert any(t["changed"] for t in rec["tracks"] if t.get("winner"))
+    assert (ws.object_dir(o) / "refine" / "composite.jpg").is_file() and (ws.object_dir(o) / "refine" / "result.png").is_file()
+    # every (view, part) of a track carries the track's winner
+    for t in rec["tracks"]:
+        mats = {l["material"] for l in rec["labels"] if l["track"] == t["track"] and l["refined"]}
+        assert len(mats) <= 1
+
+
+def test_failed_composite_keeps_raw_labels(synth_src, tmp_path):
+    ws = _ws(synth_src, tmp_path / "ws")
+    run_stage(ws, QueryStage(backend="mock", backend_options={"noise": 0.3}), progress=False)
+    with FakeVLMServer(faults=lambda i: "500") as server:
+        opts = {"url": server.url, "model": "m", "max_retries": 1, "backoff_base": 0.01}
+        report = run_stage(ws, RefineStage(backend="http", backend_options=opts), progress=False)
+    assert report.counts["done"] == len(ws.object_ids())
+    for o, rec in ws.iter_records("refine"):
+        assert rec["composite"]["status"] == "failed" and rec["composite"]["error_kind"] == "http_5xx"
+        raw = {(a["view"], a["part"]): a["material"] for a in ws.read_record("query", o)["answers"] if a["status"] == "accepted"}
+        assert all(not l["refined"] and l["material"] == raw[(l["view"], l["part"])] for l in rec["labels"])
+
+
+def test_single_view_objects_get_raw_labels(tmp_path):
+    f.folder_object(tmp_path / "src", "one", views=1)
+    ws = _ws(tmp_path / "src", tmp_path / "ws")
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    run_stage(ws, RefineStage(backend="mock"), progress=False)
+    rec = ws.read_record("refine", "one")
+    assert rec["composite"]["status"] == "skipped" and rec["labels"] and not any(l["refined"] for l in rec["labels"])
+
+
+def test_composite_answer_validation():
+    tags = {"V0": "000", "V1": "001"}
+    parts = {"000": {1, 2}, "001": {1}}
+    text = json.dumps({"corrections": [{"view": "V0", "part": 2, "material": "wood"},
+                                       {"view": "V7", "part": 1, "material": "wood"},
+                                       {"view": "V1", "part": 5, "material": "wood"},
+                                       {"view": "V1", "part": 1, "material": "kryptonite"}]})
+    good, dropped = parse_corrections(text, tags, parts, ["wood", "steel"])
+    assert good == [{"view": "000", "part": 2, "material": "wood"}]
+    assert len(dropped) == 3 and "V7" in dropped[0]
+    assert parse_corrections("nonsense", tags, parts, ["wood"])[0] is None
+
+
+def test_vote_ties_shore_and_corrections():
+    table = load_table()
+    a = lambda m, c, lo=40, hi=60, s="D": {"material": m, "confidence": c, "shore_min": lo, "shore_max": hi, "shore_scale": s}
+    raw = {("v0", 1): a("wood", 0.9, 50, 60), ("v1", 1): a("plastic", 0.6), ("v2", 1): a("wood", 0.8, 54, 70),
+           ("v3", 1): a("plastic", 0.55)}
+    labels, summary = vote([[("v0", 1), ("v1", 1), ("v2", 1), ("v3", 1)]], raw, {}, table, refined=True)
+    assert summary[0]["winner"] == "wood"  # 2-2 tie, broken by summed confidence
+    assert {l["material"] for l in labels} == {"wood"}
+    assert labels[0]["shore_min"] == 52 and labels[0]["shore_max"] == 65  # medians of the winner's answers
+    labels, summary = vote([[("v0", 1), ("v1", 1)]], {("v0", 1): a("wood", 0.9)}, {("v0", 1): "steel", ("v1", 1): "steel"},
+                           table, refined=True)
+    steel = table["steel"].shore
+    assert summary[0]["winner"] == "steel" and labels[1]["shore_scale"] == steel.scale
+    assert labels[1]["shore_min"] == round(steel.min)
+
+
+def test_refine_cli(cli_run, synth_src, tmp_path):
+    ws = _ws(synth_src, tmp_path / "ws")
+    cli_run("query", ws.root, "--noise", "0.3", "-q")
+    result = cli_run("refine", ws.root, "-q", "--preview")
+    assert "refine:" in result.output and f"{len(ws.object_ids())} done" in result.output
