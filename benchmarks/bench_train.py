@@ -1,0 +1,56 @@
+"""Epoch time of the tiny configuration with and without --cache-features (CPU).
+
+Writes synthetic shards, trains a frozen-backbone tiny model for a few epochs twice (no
+cache; cache) and prints the mean epoch time after the first epoch (the cached run's first
+epoch fills the cache) and the ratio.
+
+    .venv/bin/python benchmarks/bench_train.py [--images 64] [--crop 56] [--epochs 3]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from physlabel.model.physvggt import CONFIGS
+from physlabel.training.config import TrainConfig
+from physlabel.training.loop import train
+from physlabel.training.synthetic import write_synthetic_shards
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--images", type=int, default=64)
+    ap.add_argument("--crop", type=int, default=56)
+    ap.add_argument("--epochs", type=int, default=3)
+    ap.add_argument("--depth", type=int, default=CONFIGS["tiny"].depth, help="aggregator depth of the tiny backbone")
+    ap.add_argument("--num-workers", type=int, default=0)
+    args = ap.parse_args()
+    mcfg = CONFIGS["tiny"].replace(backbone_train="frozen", depth=args.depth)
+    with tempfile.TemporaryDirectory() as tmp:
+        data = write_synthetic_shards(Path(tmp) / "data", train=args.images, validation=0,
+                                      size=args.crop + 8, seed=0)
+        results = {}
+        for cached in (False, True):
+            cfg = TrainConfig(crop=args.crop, epochs=args.epochs, num_workers=args.num_workers, progress=False,
+                              cache_features=cached, lr=1e-3)
+            run = Path(tmp) / f"run-{int(cached)}"
+            t0 = time.perf_counter()
+            train(data, run, model_config=mcfg, train_config=cfg, report=lambda s: None)
+            recs = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+            times = [r["epoch_time_s"] for r in recs]
+            results[cached] = times
+            later = sum(times[1:]) / max(1, len(times) - 1)
+            print(f"cache={'on ' if cached else 'off'}  epoch times {['%.2f' % t for t in times]} s  "
+                  f"mean after epoch 1 {later:.2f} s  total {time.perf_counter() - t0:.1f} s")
+        off = sum(results[False][1:]) / max(1, len(results[False]) - 1)
+        on = sum(results[True][1:]) / max(1, len(results[True]) - 1)
+        print(f"images {args.images}, crop {args.crop}, tiny depth {args.depth}: "
+              f"epoch {off:.2f} s without cache, {on:.2f} s with cache, ratio {off / on:.2f}x "
+              f"(cache fill epoch {results[True][0]:.2f} s)")
+
+
+if __name__ == "__main__":
+    main()
