@@ -1,12 +1,12 @@
 """Query-stage client efficiency and per-part overhead.
 
-    python benchmarks/bench_query.py [--objects 40] [--views 4] [--size 512]
+    python benchmarks/bench_query.py [--objects 48] [--views 4] [--size 512]
 
 1. Against the loopback mock server (physlabel.vlm.fake_server) answering every request
    after 100 ms, with --concurrency 16: the ideal is 16 / 0.1 s = 160 parts/s; prints the
    throughput reached and its ratio to the ideal (target >= 0.90).
-2. With the mock backend (no latency): seconds per part for composing the three panels,
-   encoding, validation, caching and records (target <= 5 ms per part).
+2. With a backend that answers at once (a mock): seconds per part for reading the views,
+   composing and encoding the three panels, validation, caching and records (target <= 5 ms).
 Each run uses a fresh workspace and cache, so every call is made.
 """
 from __future__ import annotations
@@ -27,23 +27,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 
 def build(src: Path, objects: int, views: int, size: int) -> None:
-    rng = np.random.default_rng(0)
-    parts_json = {"parts": {"1": {"material": "wood", "shore_scale": "D", "shore": 60.0},
-                            "2": {"material": "rubber", "shore_scale": "A", "shore": 50.0}}}
-    for o in range(objects):
-        root = src / f"obj{o:04d}"
-        (root / "gt" / "parts").mkdir(parents=True)
-        for v in range(views):
-            parts = np.zeros((size, size), np.uint8)
-            a, b = size // 6, size - size // 6
-            parts[a:b, a:b] = 1
-            parts[a:b, size // 2 + int(rng.integers(-size // 10, size // 10)):b] = 2
-            rgb = (rng.integers(60, 200, (3, 3))[parts] + rng.normal(0, 6, (size, size, 3))).clip(0, 255).astype(np.uint8)
-            rgb[parts == 0] = 240
-            bgra = np.dstack([rgb[:, :, ::-1], np.where(parts > 0, 255, 0).astype(np.uint8)])
-            cv2.imwrite(str(root / f"{v:03d}.png"), bgra)
-            cv2.imwrite(str(root / "gt" / "parts" / f"{v:03d}.png"), parts)
-        (root / "gt" / "parts.json").write_text(json.dumps(parts_json))
+    """The synthetic corpus (`physlabel synth`): product-render-like views, ~9 parts a view."""
+    from physlabel.synth import synthesize
+
+    synthesize(src, objects=objects, views=views, size=size, seed=1, progress=False)
 
 
 def fresh_workspace(template: Path, dest: Path):
@@ -60,7 +47,7 @@ def fresh_workspace(template: Path, dest: Path):
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--objects", type=int, default=40)
+    ap.add_argument("--objects", type=int, default=48)
     ap.add_argument("--views", type=int, default=4)
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--concurrency", type=int, default=16)
@@ -70,12 +57,12 @@ def main() -> None:
     from physlabel.ingest import ingest
     from physlabel.query.stage import QueryStage
     from physlabel.stages.runner import run_stage
+    from physlabel.vlm.client import VLMClient
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         build(tmp / "src", args.objects, args.views, args.size)
         ingest(tmp / "src", tmp / "template", progress=False)
-        parts = args.objects * args.views * 2
 
         ws = fresh_workspace(tmp / "template", tmp / "ws_http")
         # The server runs in its own process, as a real one would, so its CPU is not ours.
@@ -91,17 +78,35 @@ def main() -> None:
         finally:
             server.kill()
         made = ws.read_report("query")["calls_made"]
+        parts = sum(len(r["answers"]) for _, r in ws.iter_records("query"))
         ideal = args.concurrency / args.delay
         rate = made / seconds
         print(f"http: {made} calls for {parts} parts in {seconds:.2f} s = {rate:.1f} parts/s; "
               f"ideal {ideal:.0f}/s; efficiency {rate / ideal:.3f} (target >= 0.90); done={report.counts['done']}")
 
-        ws = fresh_workspace(tmp / "template", tmp / "ws_mock")
+        ws = fresh_workspace(tmp / "template", tmp / "ws_fixed")
+        stage = QueryStage(backend="mock")
+        stage._client = VLMClient(FixedAnswer(), None, prompt_version=stage.prompt_version)
         t0 = time.perf_counter()
-        run_stage(ws, QueryStage(backend="mock"), progress=False)
-        per_part = (time.perf_counter() - t0) / parts
-        print(f"mock: {per_part * 1000:.2f} ms per part of panels, encoding, validation, cache and records "
-              f"at {args.size}x{args.size} (target <= 5 ms)")
+        run_stage(ws, stage, progress=False)
+        per_part = (time.perf_counter() - t0) / sum(len(r["answers"]) for _, r in ws.iter_records("query"))
+        print(f"overhead: {per_part * 1000:.2f} ms per part for reading views, composing and encoding panels, "
+              f"validation, cache and records at {args.size}x{args.size} (target <= 5 ms)")
+
+
+class FixedAnswer:
+    """A mock backend for this benchmark: answers at once, so only our own work is timed."""
+
+    name, model, concurrency = "fixed-answer-mock", "none", 1
+
+    def params(self):
+        return {}
+
+    def complete(self, request):
+        from physlabel.vlm.base import Completion
+
+        return Completion(text=json.dumps({"material": "wood", "shore_scale": "D", "shore_min": 40,
+                                           "shore_max": 60, "confidence": 0.9}), mock=True)
 
 
 if __name__ == "__main__":

@@ -3,12 +3,14 @@
     .venv/bin/python benchmarks/bench_segment.py [--size 512] [--views 8] [CORPUS]
 
 Without CORPUS it renders `physlabel synth` views of the given size into a temp folder.
-Runs on one core (cv2.setNumThreads(1), torch not imported).
+Runs on one core (cv2.setNumThreads(1), torch not imported); depth and K from the corpus
+(depth/<view>.npy, cameras.json) when present. Pin it too: `taskset -c 0 ...`.
 """
 from __future__ import annotations
 
 import argparse
 import glob
+import json
 import subprocess
 import sys
 import tempfile
@@ -44,8 +46,10 @@ def main() -> None:
         name = Path(p).stem
         dpath = Path(p).parent / "depth" / f"{name}.npy"
         depth = np.load(dpath) if dpath.is_file() else None
+        cams = Path(p).parent / "cameras.json"
+        K = json.loads(cams.read_text())["views"].get(name, {}).get("K") if cams.is_file() else None
         t0 = time.perf_counter()
-        raw, scores = segment_classical(img.rgb, fg, depth)
+        raw, scores = segment_classical(img.rgb, fg, depth, K=K)
         clean_part_map(raw, fg, scores=scores)
         times.append(time.perf_counter() - t0)
     print(f"classical: {np.mean(times):.3f} s/view (median {np.median(times):.3f}, max {np.max(times):.3f}) "

@@ -28,7 +28,7 @@ COMMANDS = [
     ("materials_cmd", "materials"),
     ("train_cmd", "train"),
     ("predict_cmd", "predict"),
-    ("predict_cmd", "evaluate"),
+    ("predict_cmd", "evaluate"),  # the `eval` command
     ("demo_cmd", "demo"),
 ]
 

@@ -7,6 +7,7 @@ from physlabel.query.stage import QueryStage
 from physlabel.stages.runner import run_stage
 from physlabel.workspace import Workspace
 
+from physlabel.cli.executor_options import executor_kwargs, executor_options
 from physlabel.cli.common import force_option, print_report, quiet_option, workers_option
 from physlabel.cli.vlm_options import backend_options, vlm_options
 
@@ -22,15 +23,16 @@ from physlabel.cli.vlm_options import backend_options, vlm_options
 @click.option("--prompt-version", default="query_v1", show_default=True, help="Template in prompts/.")
 @force_option
 @workers_option
+@executor_options
 @quiet_option
 def query(ws, backend, url, model, dialect, api_key_env, concurrency, rps, connect_timeout, read_timeout,
           max_retries, device, noise, seed, min_confidence, panel_size, panel_format, save_panels, prompt_version,
-          force, workers, quiet):
+          force, workers, executor, ray_address, cpus_per_worker, gpus_per_worker, quiet):
     """Ask a vision-language model for each part's material and Shore range.
 
     Per (view, part): a three-panel image (whole object | part highlighted | close-up)
     and the prompt; answers are validated against the schema and cached in
-    WS/cache/vlm.sqlite, so a rerun never repeats a finished call.
+    WS/cache/vlm-<host>.sqlite, so a rerun never repeats a finished call.
     """
     workspace = Workspace.open(ws)
     options = backend_options(backend, url, model, dialect, api_key_env, concurrency, rps, connect_timeout,
@@ -40,7 +42,8 @@ def query(ws, backend, url, model, dialect, api_key_env, concurrency, rps, conne
     stage = QueryStage(backend=backend, backend_options=options, min_confidence=min_confidence,
                        panel_size=panel_size, panel_format=panel_format, save_panels=save_panels,
                        prompt_version=prompt_version)
-    print_report(run_stage(workspace, stage, force=force, workers=workers, progress=not quiet))
+    print_report(run_stage(workspace, stage, force=force, workers=workers, progress=not quiet,
+                           **executor_kwargs(executor, ray_address, cpus_per_worker, gpus_per_worker)))
     summary = workspace.read_report("query") or {}
     click.echo(f"calls made {summary.get('calls_made', 0)}, cached {summary.get('calls_cached', 0)}; "
                f"answers {summary.get('answers', {})}")

@@ -7,6 +7,7 @@ from physlabel.refine.stage import RefineStage
 from physlabel.stages.runner import run_stage
 from physlabel.workspace import Workspace
 
+from physlabel.cli.executor_options import executor_kwargs, executor_options
 from physlabel.cli.common import force_option, print_report, quiet_option, workers_option
 from physlabel.cli.vlm_options import backend_options, vlm_options
 
@@ -22,10 +23,11 @@ from physlabel.cli.vlm_options import backend_options, vlm_options
 @click.option("--preview", is_flag=True, help="Write objects/<id>/refine/composite.jpg and result.png.")
 @force_option
 @workers_option
+@executor_options
 @quiet_option
 def refine(ws, backend, url, model, dialect, api_key_env, concurrency, rps, connect_timeout, read_timeout,
            max_retries, device, noise, seed, refine_noise, tile_size, no_composite, prompt_version, preview,
-           force, workers, quiet):
+           force, workers, executor, ray_address, cpus_per_worker, gpus_per_worker, quiet):
     """Give each physical part one material in all views.
 
     Groups (view, part) pairs into tracks (geometrically with depth and cameras, else by
@@ -41,4 +43,5 @@ def refine(ws, backend, url, model, dialect, api_key_env, concurrency, rps, conn
         click.echo("refine: mock backend - corrections come from ground truth, not a model", err=True)
     stage = RefineStage(backend=backend, backend_options=options, tile_size=tile_size, composite=not no_composite,
                         prompt_version=prompt_version, preview=preview)
-    print_report(run_stage(workspace, stage, force=force, workers=workers, progress=not quiet))
+    print_report(run_stage(workspace, stage, force=force, workers=workers, progress=not quiet,
+                           **executor_kwargs(executor, ray_address, cpus_per_worker, gpus_per_worker)))

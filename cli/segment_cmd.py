@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import click
 
+from physlabel.cli.executor_options import executor_kwargs, executor_options
 from physlabel.cli.common import force_option, print_report, quiet_option, workers_option
 
 
@@ -19,8 +20,9 @@ from physlabel.cli.common import force_option, print_report, quiet_option, worke
 @click.option("--stability-thresh", type=click.FloatRange(0, 1), default=0.95, show_default=True, help="sam2: stability-score threshold.")
 @click.option("--device", default="auto", show_default=True, help="sam2: torch device (auto = cuda when present).")
 @click.option("--superpixels", type=click.IntRange(4), default=400, show_default=True, help="classical: watershed seeds per view.")
-@click.option("--merge-threshold", type=click.FloatRange(0), default=9.0, show_default=True,
-              help="classical: merge cost (about a Lab distance) where merging stops; higher = fewer parts.")
+@click.option("--merge-threshold", type=click.FloatRange(0), default=None,
+              help="classical: merge cost (about a Lab distance) where merging stops; higher = fewer parts "
+                   "[15 with depth, 9 without].")
 @click.option("--no-depth", is_flag=True, help="classical: ignore depth maps.")
 @click.option("--min-part-area", type=click.FloatRange(0, 1), default=0.004, show_default=True,
               help="Parts smaller than this fraction of the foreground are absorbed by neighbours.")
@@ -28,9 +30,11 @@ from physlabel.cli.common import force_option, print_report, quiet_option, worke
 @click.option("--preview", is_flag=True, help="Also write objects/<id>/segment/preview.png (parts coloured and numbered).")
 @force_option
 @workers_option
+@executor_options
 @quiet_option
 def segment(ws, backend, model, points_per_side, points_per_batch, iou_thresh, stability_thresh, device,
-            superpixels, merge_threshold, no_depth, min_part_area, max_parts, preview, force, workers, quiet):
+            superpixels, merge_threshold, no_depth, min_part_area, max_parts, preview, force, workers,
+            executor, ray_address, cpus_per_worker, gpus_per_worker, quiet):
     """Write non-overlapping part maps of every view to WS/objects/<id>/segment/.
 
     Foreground from the view's mask (alpha or mask file), else estimated from the light
@@ -46,10 +50,12 @@ def segment(ws, backend, model, points_per_side, points_per_batch, iou_thresh, s
 
     cfg = SegmentConfig(
         backend=backend,
-        classical=ClassicalConfig(superpixels=superpixels, threshold=merge_threshold),
+        classical=ClassicalConfig(superpixels=superpixels, **({} if merge_threshold is None else
+                                  {"threshold": merge_threshold, "no_depth_threshold": merge_threshold})),
         sam2=Sam2Config(model=model, points_per_side=points_per_side, points_per_batch=points_per_batch,
                         pred_iou_thresh=iou_thresh, stability_score_thresh=stability_thresh, device=device),
         post=PostConfig(min_part_area=min_part_area, max_parts=max_parts),
         use_depth=not no_depth, preview=preview)
-    report = segment_ws(Workspace.open(ws), cfg, force=force, workers=workers, progress=not quiet)
+    report = segment_ws(Workspace.open(ws), cfg, force=force, workers=workers, progress=not quiet,
+                        **executor_kwargs(executor, ray_address, cpus_per_worker, gpus_per_worker))
     print_report(report)

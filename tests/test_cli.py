@@ -26,8 +26,13 @@ def test_console_entry_point_and_one_line_errors(tmp_path):
 
 
 def test_wheel_carries_materials_prompts_and_cli(tmp_path):
+    import shutil
+
+    # build from a copy: setuptools writes build/ into the source tree
+    src = tmp_path / "src"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".venv", ".git", "build", "*.egg-info", "__pycache__"))
     out = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                          "-w", str(tmp_path), str(ROOT)], capture_output=True, text=True)
+                          "-w", str(tmp_path), str(src)], capture_output=True, text=True)
     if out.returncode != 0:
         pytest.fail(out.stderr[-2000:])
     wheel = next(tmp_path.glob("physlabel-*.whl"))

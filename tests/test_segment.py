@@ -180,3 +180,61 @@ def test_cli_segment(tmp_path):
     assert "segment: 1 done" in result.output
     rec = json.loads((ws.object_dir(ws.object_ids()[0]) / "segment.json").read_text())
     assert rec["config"]["post"]["max_parts"] == 4
+
+
+def _fold_view(concave: bool, size=128):
+    """Two same-colour planar faces meeting at a vertical crease in the middle of the view:
+    a valley (concave from the camera: the crease is the farthest line) or a ridge."""
+    rng = np.random.default_rng(0)
+    u = np.arange(size, dtype=np.float32)
+    fg = np.zeros((size, size), bool)
+    fg[16:112, 16:112] = True
+    dist = 48 - np.abs(u - 64)  # 0 at the crease
+    z = 2.0 + (0.004 if concave else -0.004) * dist
+    depth = np.where(fg, np.broadcast_to(z, (size, size)), 0).astype(np.float32)
+    rgb = np.full((size, size, 3), 230, np.uint8)
+    rgb[fg] = np.clip(np.array([150, 110, 70]) + rng.normal(0, 6, (int(fg.sum()), 3)), 0, 255).astype(np.uint8)
+    K = np.array([[256.0, 0, 63.5], [0, 256.0, 63.5], [0, 0, 1]])
+    gt = np.zeros((size, size), np.uint16)
+    gt[16:112, 16:64] = 1
+    gt[16:112, 64:112] = 2
+    return rgb, fg, depth, K, gt
+
+
+def test_geometry_cues_concave_and_convex_creases():
+    from physlabel.segment.geometry import pair_cues
+
+    for concave in (True, False):
+        _, fg, depth, K, _ = _fold_view(concave)
+        cues = pair_cues(depth, fg, K)
+        hor_concave, hor_convex = cues.concave[0], cues.convex[0]
+        at_crease, away = slice(62, 65), slice(30, 50)
+        strong, other = (hor_concave, hor_convex) if concave else (hor_convex, hor_concave)
+        assert strong[20:108, at_crease].max(1).min() > 0.9  # every row sees the crease
+        assert other[20:108, 20:108].max() == 0
+        assert hor_concave[20:108, away].max() == 0 and hor_convex[20:108, away].max() == 0
+        assert cues.cut[20:108, 62:66].any(1).all() and not cues.cut[20:108, away].any()
+        assert cues.jump[0][20:108, 17:110].max() == 0  # the faces are smooth: no depth jump inside
+
+
+def test_classical_splits_same_colour_parts_at_concave_crease():
+    from physlabel.segment.classical import segment_classical
+
+    rgb, fg, depth, K, gt = _fold_view(concave=True)
+    raw, scores = segment_classical(rgb, fg, depth, K=K)
+    parts, _ = clean_part_map(raw, fg, scores=scores)
+    assert min(_best_ious(gt, parts)) > 0.85
+    # the same faces as a convex ridge (two faces of one box-shaped part) stay one part
+    rgb, fg, depth, K, gt = _fold_view(concave=False)
+    raw, scores = segment_classical(rgb, fg, depth, K=K)
+    parts, _ = clean_part_map(raw, fg, scores=scores)
+    assert len(np.unique(parts[fg])) == 1
+    # without depth nothing separates the two faces: no split is required, only a valid map
+    raw, scores = segment_classical(rgb, fg, None)
+    parts, _ = clean_part_map(raw, fg, scores=scores)
+    assert ((parts > 0) == fg).all()
+    # a depth map without K falls back to an assumed field of view and still sees the crease
+    rgb, fg, depth, K, gt = _fold_view(concave=True)
+    raw, scores = segment_classical(rgb, fg, depth)
+    parts, _ = clean_part_map(raw, fg, scores=scores)
+    assert min(_best_ious(gt, parts)) > 0.85

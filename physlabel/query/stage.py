@@ -7,9 +7,10 @@ low_confidence, invalid, error). Only accepted answers are used downstream.
 from __future__ import annotations
 
 import logging
+import socket
 import statistics
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import cv2
 import numpy as np
@@ -30,7 +31,9 @@ log = logging.getLogger(__name__)
 
 
 def cache_path(ws: Workspace) -> Path:
-    return ws.root / "cache" / "vlm.sqlite"
+    """One SQLite file per host: SQLite's locking does not work across hosts on NFS/Lustre,
+    so Ray workers on several nodes must not share a file."""
+    return ws.root / "cache" / f"vlm-{socket.gethostname()}.sqlite"
 
 
 class VLMStage:
@@ -102,14 +105,15 @@ class QueryStage(VLMStage):
     def summary(self, ws: Workspace) -> dict[str, Any]:
         return query_report(ws)
 
-    def _requests(self, ws: Workspace, object_id: str) -> tuple[list[dict[str, Any]], list[VLMRequest], list[dict]]:
+    def _requests(self, ws: Workspace, object_id: str, failed: list[dict]) -> Iterator[tuple[dict[str, Any], VLMRequest]]:
+        """(item, request) per part, yielded as each panel is composed; bad views go to `failed`."""
         record = ws.object_record(object_id)
         segment = ws.read_record("segment", object_id) or {}
         vocabulary = ws.materials.names
         prompt = render(self.prompt_version, vocabulary="\n".join(f"- {m}" for m in vocabulary))
         schema = part_schema(vocabulary)
         gt_parts = (record.get("gt") or {}).get("parts")
-        items, requests, failed = [], [], []
+        mock = self.client.backend.name == "mock"
         for view in record["views"]:
             seg = segment.get("views", {}).get(view["name"])
             if not seg or seg.get("status") != "ok":
@@ -121,8 +125,8 @@ class QueryStage(VLMStage):
             except (ItemError, OSError) as exc:
                 failed.append({"view": view["name"], "reason": str(exc)})
                 continue
-            truth = {}
-            if gt_parts and view.get("gt_parts"):
+            truth, gt_map = {}, None
+            if mock and gt_parts and view.get("gt_parts"):
                 gt_map = read_label_png(ws.object_file(object_id, view["gt_parts"]))
                 truth = majority_gt_material(gt_map, parts, {int(k): v["material"] for k, v in gt_parts.items()})
             composer = PanelComposer(rgb, parts, foreground=fg, panel=self.panel_size)
@@ -135,25 +139,31 @@ class QueryStage(VLMStage):
                 if self.save_panels:
                     ext = "png" if self.panel_format == "png" else "jpg"
                     atomic_write_bytes(ws.object_dir(object_id) / "query" / f"{view['name']}_p{pid}.{ext}", data)
-                hints: dict[str, Any] = {"key": f"{object_id}/{view['name']}/{pid}",
-                                         "mean_rgb": list(cv2.mean(rgb, mask=(parts == pid).astype(np.uint8))[:3])}
-                if pid in truth:
-                    hints["truth"] = truth[pid]
-                    gt_part = _gt_part_for(gt_parts, truth[pid], gt_map, parts, pid)
-                    if gt_part:
-                        hints["truth_shore"], hints["truth_scale"] = gt_part.get("shore"), gt_part.get("shore_scale")
-                items.append({"view": view["name"], "part": pid})
-                requests.append(VLMRequest(images=[data], mime=mime, prompt=prompt, schema=schema, task="query",
-                                           choices={"material": vocabulary}, hints=hints))
-        return items, requests, failed
+                hints: dict[str, Any] = {}
+                if mock:  # what only the mock may know; a real model gets the image and the prompt
+                    hints = {"key": f"{object_id}/{view['name']}/{pid}",
+                             "mean_rgb": [round(c, 1) for c in cv2.mean(rgb, mask=(parts == pid).astype(np.uint8))[:3]]}
+                    if pid in truth:
+                        hints["truth"] = truth[pid]
+                        gt_part = _gt_part_for(gt_parts, truth[pid], gt_map, parts, pid)
+                        if gt_part:
+                            hints["truth_shore"], hints["truth_scale"] = gt_part.get("shore"), gt_part.get("shore_scale")
+                yield ({"view": view["name"], "part": pid},
+                       VLMRequest(images=[data], mime=mime, prompt=prompt, schema=schema, task="query",
+                                  choices={"material": vocabulary}, hints=hints))
 
     def process(self, ws: Workspace, object_id: str) -> dict[str, Any]:
         client = self.client_for(ws)
-        items, requests, failed_views = self._requests(ws, object_id)
-        if not requests:
-            raise ItemError("no segmented parts to query" + (f" ({failed_views[0]['reason']})" if failed_views else ""))
         vocabulary = ws.materials.names
-        results = client.ask_many(requests, lambda text: validate_part_answer(text, vocabulary, 0.0).answer is not None)
+        parses = lambda text: validate_part_answer(text, vocabulary, 0.0).answer is not None
+        failed_views: list[dict] = []
+        items, futures = [], []
+        for item, request in self._requests(ws, object_id, failed_views):
+            items.append(item)
+            futures.append(client.submit(request, parses))  # on the wire while the next panel is composed
+        if not items:
+            raise ItemError("no segmented parts to query" + (f" ({failed_views[0]['reason']})" if failed_views else ""))
+        results = [f.result() for f in futures]
         answers = [self._answer(item, result, vocabulary) for item, result in zip(items, results)]
         return {"answers": answers, "failed_views": failed_views, "mock": client.backend.name == "mock",
                 "calls": {"made": sum(not r.cached for r in results), "cached": sum(r.cached for r in results),

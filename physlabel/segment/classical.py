@@ -1,38 +1,58 @@
-"""The weight-free segmenter: watershed superpixels merged by colour, texture, edges and depth.
+"""The weight-free segmenter: superpixels merged by colour, texture, edges and geometry.
 
-1. Edge-preserving smoothing (bilateral) and CIE Lab.
-2. Superpixels: a grid of seeds on the foreground flooded by OpenCV's colour watershed.
-3. A region adjacency graph; the cost of merging two neighbours combines the mean edge
-   strength along their shared boundary (colour gradient, plus the relative depth jump
-   when a depth map exists) with the distance of their mean colours and of their
-   texture (standard deviation of L). Lightness counts less than chroma, so shading on
-   one part does not split it.
-4. Greedy merging of the cheapest pair until the cheapest costs more than the threshold;
+1. The view is worked on at most `work_side` pixels a side (labels are upsampled with
+   nearest neighbour at the end); edge-preserving smoothing (bilateral) and CIE Lab.
+2. Geometry, when a depth map exists (geometry.py): surface points back-projected with K
+   (a 45 deg field of view is assumed without K), normals, and per 4-neighbour pixel pair a
+   depth-discontinuity strength and a crease strength split into convex and concave.
+3. Superpixels: a grid of seeds on the foreground flooded by OpenCV's colour watershed,
+   then cut along depth discontinuities and creases, so no superpixel crosses them.
+4. A region adjacency graph built in one pass over horizontal/vertical neighbour pairs
+   (np.unique of the label pairs). The cost of merging two neighbours combines the mean
+   colour edge strength along their shared boundary with the distance of their mean
+   colours and texture (standard deviation of L; lightness counts less than chroma, so
+   shading on one part does not split it), plus the mean depth-discontinuity, concave
+   crease and convex crease strengths along the boundary. Concave creases (where two
+   parts meet: the normals across the boundary point towards each other) and depth jumps
+   cost much more than convex ones (the faces of one box-shaped part).
+5. Greedy merging of the cheapest pair until the cheapest costs more than the threshold;
    boundary sums are additive, so merged regions keep exact statistics.
 The raw labels then go through the shared post-processing (postprocess.py).
 """
 from __future__ import annotations
 
-import heapq
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
+from physlabel.segment.geometry import PairCues, pair_cues
 from physlabel.segment.postprocess import fill_nearest
-
-MAX_SIDE = 640  # larger views are segmented at this size and the labels upsampled
 
 
 @dataclass(frozen=True)
 class ClassicalConfig:
     superpixels: int = 400
-    threshold: float = 9.0  # merge cost (about a Lab distance) at which merging stops
-    edge_weight: float = 0.6
+    threshold: float = 15.0  # merge cost (about a Lab chroma distance) at which merging stops, with depth
+    edge_weight: float = 0.2
     colour_weight: float = 1.0
-    texture_weight: float = 0.5
-    lightness_weight: float = 0.5
-    depth_weight: float = 40.0  # cost per unit of relative depth jump across a boundary
+    texture_weight: float = 0.1
+    lightness_weight: float = 0.2  # shading changes lightness far more than chroma
+    depth_weight: float = 16.0  # cost of a boundary that lies entirely on depth jumps
+    concave_weight: float = 40.0  # ... entirely on concave creases (where parts meet)
+    convex_weight: float = -4.0  # ... entirely on convex creases (faces of one part: a bonus)
+    crease_deg: float = 30.0  # normal angle at which a crease counts fully (half at 2/3 of it)
+    work_side: int = 256  # views are segmented at most this many pixels a side
+    # without depth (colour and texture only) the stronger colour terms of the earlier,
+    # colour-only segmenter do better (synth corpus: 0.58 vs 0.53 mean best-match IoU)
+    no_depth_threshold: float = 9.0
+    no_depth_edge_weight: float = 0.6
+    no_depth_texture_weight: float = 0.5
+    no_depth_lightness_weight: float = 0.5
+
+    def colour_only(self) -> "ClassicalConfig":
+        return replace(self, threshold=self.no_depth_threshold, edge_weight=self.no_depth_edge_weight,
+                       texture_weight=self.no_depth_texture_weight, lightness_weight=self.no_depth_lightness_weight)
 
 
 def _weighted_lab(rgb: np.ndarray, lw: float) -> np.ndarray:
@@ -54,13 +74,13 @@ def superpixels(rgb_smooth: np.ndarray, fg: np.ndarray, n: int) -> np.ndarray:
     markers[ys, xs] = np.arange(1, len(ys) + 1)
     # every foreground component gets at least one seed
     k, cc = cv2.connectedComponents(fg.astype(np.uint8), connectivity=8)
-    seeded = set(np.unique(cc[ys, xs]).tolist())
+    seeded = np.zeros(k, bool)
+    seeded[cc[ys, xs]] = True
     nxt = len(ys) + 1
-    for c in range(1, k):
-        if c not in seeded:
-            yy, xx = np.nonzero(cc == c)
-            markers[yy[len(yy) // 2], xx[len(xx) // 2]] = nxt
-            nxt += 1
+    for c in np.flatnonzero(~seeded[1:]) + 1:
+        yy, xx = np.nonzero(cc == c)
+        markers[yy[len(yy) // 2], xx[len(xx) // 2]] = nxt
+        nxt += 1
     bg_id = nxt
     markers[~fg] = bg_id
     cv2.watershed(cv2.cvtColor(rgb_smooth, cv2.COLOR_RGB2BGR), markers)
@@ -69,117 +89,160 @@ def superpixels(rgb_smooth: np.ndarray, fg: np.ndarray, n: int) -> np.ndarray:
     return fill_nearest(markers, fg & (markers == 0))
 
 
+def cut_superpixels(sp: np.ndarray, fg: np.ndarray, cut: np.ndarray) -> np.ndarray:
+    """Split every superpixel along `cut` pixels (True = on a depth jump or crease):
+    ids become (superpixel, connected component of the uncut foreground) pairs; cut
+    pixels take the nearest region."""
+    free = fg & ~cut
+    k, cc = cv2.connectedComponents(free.astype(np.uint8), connectivity=4)
+    key = sp.astype(np.int64) * (k + 1) + cc
+    key[~free] = 0
+    uniq, inv = np.unique(key, return_inverse=True)
+    labels = inv.reshape(sp.shape).astype(np.int32)
+    if uniq[0] != 0:
+        labels += 1
+    labels[~free] = 0
+    return fill_nearest(labels, fg & ~free)
+
+
+def _pairs(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Label of both pixels of every horizontal, then vertical, 4-neighbour pair."""
+    a = np.concatenate([labels[:, :-1].ravel(), labels[:-1, :].ravel()]).astype(np.int64)
+    b = np.concatenate([labels[:, 1:].ravel(), labels[1:, :].ravel()]).astype(np.int64)
+    return a, b
+
+
 class _Graph:
-    def __init__(self, labels, lab, edge, cfg: ClassicalConfig):
+    """Region adjacency graph of superpixels; merging is vectorised (see merge_all)."""
+
+    def __init__(self, labels: np.ndarray, lab: np.ndarray, edge: np.ndarray,
+                 cues: PairCues | None, cfg: ClassicalConfig):
         n = int(labels.max()) + 1
         flat = labels.ravel()
-        self.area = np.bincount(flat, minlength=n).astype(np.float64)
-        self.sum = np.stack([np.bincount(flat, lab[..., c].ravel(), n) for c in range(3)], 1)
+        self.n = n
         L = lab[..., 0].ravel().astype(np.float64)
-        self.sumL2 = np.bincount(flat, L * L, n)
-        a = np.concatenate([labels[:, :-1].ravel(), labels[:-1, :].ravel()]).astype(np.int64)
-        b = np.concatenate([labels[:, 1:].ravel(), labels[1:, :].ravel()]).astype(np.int64)
+        # per superpixel: area, sum of L, a, b, sum of L^2 (additive, so regions keep exact stats)
+        self.node = np.stack([np.bincount(flat, minlength=n).astype(np.float64)]
+                             + [np.bincount(flat, lab[..., c].ravel(), n) for c in range(3)]
+                             + [np.bincount(flat, L * L, n)], 1)
+        a, b = _pairs(labels)
         e = np.concatenate([np.maximum(edge[:, :-1], edge[:, 1:]).ravel(),
                             np.maximum(edge[:-1, :], edge[1:, :]).ravel()]).astype(np.float64)
+        feats = [np.ones_like(e), e]
+        if cues is not None:
+            feats += [cues.flat("jump"), cues.flat("concave"), cues.flat("convex")]
+        else:
+            feats += [np.zeros_like(e)] * 3
         keep = (a != b) & (a > 0) & (b > 0)
-        a, b, e = a[keep], b[keep], e[keep]
+        a, b = a[keep], b[keep]
         lo, hi = np.minimum(a, b), np.maximum(a, b)
-        key = lo * n + hi
-        uniq, inv = np.unique(key, return_inverse=True)
-        esum = np.bincount(inv, e)
-        ecnt = np.bincount(inv)
-        self.nbr: list[dict[int, list[float]]] = [dict() for _ in range(n)]
-        for k, s, c in zip(uniq.tolist(), esum.tolist(), ecnt.tolist()):
-            i, j = divmod(k, n)
-            self.nbr[i][j] = [s, c]
-            self.nbr[j][i] = [s, c]
+        uniq, inv = np.unique(lo * n + hi, return_inverse=True)
+        # per superpixel adjacency: pixel pairs, then sums of colour edge, depth jump,
+        # concave and convex crease strength along the shared boundary
+        self.ea, self.eb = uniq // n, uniq % n
+        self.estat = np.stack([np.bincount(inv, f[keep], len(uniq)) for f in feats], 1)
         self.cfg = cfg
-        self.parent = np.arange(n)
-        self.version = np.zeros(n, np.int64)
+        self.w = np.array([0.0, cfg.edge_weight, cfg.depth_weight, cfg.concave_weight, cfg.convex_weight])
+        self.rep = np.arange(n)
 
-    def _std(self, i):
-        m = self.sum[i, 0] / self.area[i]
-        return np.sqrt(max(self.sumL2[i] / self.area[i] - m * m, 0.0))
+    def regions(self):
+        """Current region stats (indexed by representative id) and region edges with costs."""
+        n, rep = self.n, self.rep
+        node = np.stack([np.bincount(rep, self.node[:, c], n) for c in range(self.node.shape[1])], 1)
+        ra, rb = rep[self.ea], rep[self.eb]
+        keep = ra != rb
+        lo, hi = np.minimum(ra, rb)[keep], np.maximum(ra, rb)[keep]
+        uniq, inv = np.unique(lo * n + hi, return_inverse=True)
+        stat = np.stack([np.bincount(inv, self.estat[keep, c], len(uniq)) for c in range(self.estat.shape[1])], 1)
+        u, v = uniq // n, uniq % n
+        return node, u, v, self._cost(node, u, v, stat)
 
-    def cost(self, i, j):
-        s, c = self.nbr[i][j]
-        mi, mj = self.sum[i] / self.area[i], self.sum[j] / self.area[j]
+    def _cost(self, node, u, v, stat):
         cfg = self.cfg
-        return (cfg.edge_weight * s / c + cfg.colour_weight * float(np.linalg.norm(mi - mj))
-                + cfg.texture_weight * abs(self._std(i) - self._std(j)))
+        area = np.maximum(node[:, 0], 1.0)
+        mean = node[:, 1:4] / area[:, None]
+        std = np.sqrt(np.maximum(node[:, 4] / area - mean[:, 0] ** 2, 0.0))
+        boundary = (stat @ self.w) / np.maximum(stat[:, 0], 1.0)
+        return (boundary + cfg.colour_weight * np.linalg.norm(mean[u] - mean[v], axis=1)
+                + cfg.texture_weight * np.abs(std[u] - std[v]))
 
     def merge_all(self, threshold: float) -> np.ndarray:
-        heap = [(self.cost(i, j), i, j, 0, 0) for i in range(len(self.nbr)) for j in self.nbr[i] if i < j]
-        heapq.heapify(heap)
-        while heap:
-            c, i, j, vi, vj = heapq.heappop(heap)
-            if c > threshold:
+        """Rounds of merging every pair of regions that are each other's cheapest neighbour
+        and cost less than the threshold (the pairs greedy cheapest-first merging takes
+        first), until no pair is left; returns the representative of every superpixel."""
+        for _ in range(10 * self.n):
+            node, u, v, cost = self.regions()
+            if not len(cost) or cost.min() > threshold:
                 break
-            if self.version[i] != vi or self.version[j] != vj or self.parent[i] != i or self.parent[j] != j:
-                continue
-            # merge j into i
-            self.parent[j] = i
-            self.area[i] += self.area[j]
-            self.sum[i] += self.sum[j]
-            self.sumL2[i] += self.sumL2[j]
-            for k, (s, cnt) in self.nbr[j].items():
-                del self.nbr[k][j]
-                if k == i:
-                    continue
-                acc = self.nbr[i].setdefault(k, [0.0, 0])
-                acc[0] += s
-                acc[1] += cnt
-                self.nbr[k][i] = acc
-            self.nbr[j] = {}
-            self.version[i] += 1
-            for k in self.nbr[i]:
-                heapq.heappush(heap, (self.cost(i, k), i, k, self.version[i], self.version[k]) if i < k
-                               else (self.cost(k, i), k, i, self.version[k], self.version[i]))
-        root = self.parent.copy()
-        for _ in range(64):
-            nxt = root[root]
-            if np.array_equal(nxt, root):
+            ends = np.concatenate([u, v])
+            costs = np.concatenate([cost, cost])
+            eidx = np.concatenate([np.arange(len(cost))] * 2)
+            order = np.lexsort((eidx, costs, ends))
+            first = np.ones(len(order), bool)
+            first[1:] = ends[order][1:] != ends[order][:-1]
+            best = np.full(self.n, -1)
+            best[ends[order][first]] = eidx[order][first]
+            mutual = (best[u] == np.arange(len(cost))) & (best[v] == np.arange(len(cost))) & (cost <= threshold)
+            if not mutual.any():
                 break
-            root = nxt
-        return root
+            lut = np.arange(self.n)
+            lut[v[mutual]] = u[mutual]
+            self.rep = lut[self.rep]
+        self._final = self.regions()
+        return self.rep
 
     def scores(self, root: np.ndarray) -> dict[int, float]:
         """Per final region: how clearly it stands apart (cheapest neighbour cost / 2 thresholds)."""
-        out = {}
-        for r in np.unique(root[1:]):
-            costs = [self.cost(int(r), k) for k in self.nbr[int(r)]]
-            out[int(r)] = float(min(1.0, (min(costs) if costs else 2 * self.cfg.threshold) / (2 * self.cfg.threshold)))
-        return out
+        _, u, v, cost = self._final
+        cheapest = np.full(self.n, np.inf)
+        np.minimum.at(cheapest, u, cost)
+        np.minimum.at(cheapest, v, cost)
+        t2 = 2 * self.cfg.threshold
+        return {int(r): float(min(1.0, (cheapest[r] if np.isfinite(cheapest[r]) else t2) / t2))
+                for r in np.unique(root[1:])}
+
+
+def _downscale(rgb, fg, depth, K, side):
+    h, w = fg.shape
+    scale = min(1.0, side / max(h, w))
+    if scale >= 1.0:
+        return rgb, fg, depth, K, 1.0
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    sx, sy = size[0] / w, size[1] / h
+    rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+    fg = cv2.resize(fg.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
+    if depth is not None:
+        depth = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
+    if K is not None:  # pixel centres at integer coordinates: u' = (u + 0.5) s - 0.5
+        K = np.array(K, np.float64).copy()
+        K[0, 0] *= sx
+        K[0, 1] *= sx
+        K[1, 1] *= sy
+        K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+        K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return rgb, fg, depth, K, scale
 
 
 def segment_classical(rgb: np.ndarray, fg: np.ndarray, depth: np.ndarray | None = None,
-                      cfg: ClassicalConfig = ClassicalConfig()) -> tuple[np.ndarray, dict[int, float]]:
-    """Raw part labels (0 outside fg) and a score per label."""
+                      cfg: ClassicalConfig = ClassicalConfig(), K=None) -> tuple[np.ndarray, dict[int, float]]:
+    """Raw part labels (0 outside fg) and a score per label. `depth` (metres, 0 = unknown)
+    and the intrinsics `K` (3x3, pixels of this view) enable the geometric cues."""
     h, w = fg.shape
-    scale = min(1.0, MAX_SIDE / max(h, w))
-    if scale < 1.0:
-        size = (max(1, round(w * scale)), max(1, round(h * scale)))
-        rgb = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
-        fg_s = cv2.resize(fg.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0
-        depth = None if depth is None else cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)
+    rgb_s, fg_s, depth_s, K_s, scale = _downscale(rgb, fg.astype(bool), depth, K, cfg.work_side)
+    cues = None
+    if depth_s is not None and (depth_s[fg_s] > 0).any():
+        cues = pair_cues(depth_s.astype(np.float32), fg_s, K_s, cfg.crease_deg)
     else:
-        fg_s = fg
-    smooth = cv2.bilateralFilter(np.ascontiguousarray(rgb), 5, 25, 5)
+        cfg = cfg.colour_only()
+    smooth = cv2.bilateralFilter(np.ascontiguousarray(rgb_s), 5, 25, 5)
     lab = _weighted_lab(smooth, cfg.lightness_weight)
     gx = cv2.Sobel(lab, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(lab, cv2.CV_32F, 0, 1, ksize=3)
     edge = np.sqrt((gx ** 2 + gy ** 2).sum(-1)) / 4.0
-    if depth is not None and (depth > 0).any():
-        d = depth.astype(np.float32)
-        valid = d > 0
-        dx = np.abs(np.diff(d, axis=1, append=d[:, -1:]))
-        dy = np.abs(np.diff(d, axis=0, append=d[-1:, :]))
-        rel = np.maximum(dx, dy) / np.maximum(d, 1e-3)
-        rel[~valid] = 0
-        rel = cv2.dilate(np.minimum(rel, 0.2), np.ones((2, 2), np.uint8))
-        edge = edge + cfg.depth_weight * rel
     sp = superpixels(smooth, fg_s, cfg.superpixels)
-    graph = _Graph(sp, lab, edge, cfg)
+    if cues is not None:
+        sp = cut_superpixels(sp, fg_s, cues.cut)
+    graph = _Graph(sp, lab, edge, cues, cfg)
     root = graph.merge_all(cfg.threshold)
     labels = root[sp].astype(np.int32)
     labels[sp == 0] = 0

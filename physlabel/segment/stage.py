@@ -41,7 +41,7 @@ _BACKEND_CACHE: dict[Any, Any] = {}  # one model per process (workers build thei
 def get_backend(cfg: SegmentConfig):
     backend = cfg.effective_backend
     if backend == "classical":
-        return lambda rgb, fg, depth=None: segment_classical(rgb, fg, depth, cfg.classical)
+        return lambda rgb, fg, depth=None, K=None: segment_classical(rgb, fg, depth, cfg.classical, K=K)
     key = (backend, cfg.sam2)
     if key not in _BACKEND_CACHE:
         from physlabel.segment.sam2 import Sam2Backend
@@ -73,7 +73,10 @@ def segment_view(ws: Workspace, object_id: str, view: dict, cfg: SegmentConfig, 
     depth = None
     if cfg.use_depth and view.get("depth"):
         depth = load_depth(ws.object_file(object_id, view["depth"]), (rgb.shape[1], rgb.shape[0]))
-    raw, scores = backend(rgb, fg, depth)
+    if depth is not None and cfg.effective_backend == "classical":
+        raw, scores = backend(rgb, fg, depth, K=view.get("K"))  # normals need the intrinsics
+    else:
+        raw, scores = backend(rgb, fg, depth)
     parts, info = clean_part_map(raw, fg, cfg.post, scores)
     folder = ws.object_dir(object_id) / "segment"
     atomic_write_bytes(folder / f"{name}.parts.png", write_label_png(parts))
@@ -119,9 +122,11 @@ class SegmentStage:
 
 
 def segment(ws: Workspace, cfg: SegmentConfig = SegmentConfig(), *, force: bool = False, workers: int = 1,
-            progress: bool = True):
+            progress: bool = True, **executor: Any):
+    """Run the segment stage; `executor` options go to run_stage (executor="ray", ...)."""
     from physlabel.stages.runner import run_stage
 
-    if cfg.effective_backend == "sam2":
+    if cfg.effective_backend == "sam2" and executor.get("executor", "local") == "local":
         get_backend(cfg)  # a missing model is a UserError before any object is touched
-    return run_stage(ws, SegmentStage(cfg), force=force, workers=workers, progress=progress)
+        # (on Ray the actors load it; a load failure there stops the run with its cause)
+    return run_stage(ws, SegmentStage(cfg), force=force, workers=workers, progress=progress, **executor)

@@ -131,12 +131,21 @@ class _ObjectWork:
 
 
 def run_stage(ws: Workspace, stage: Stage, *, object_ids: Iterable[str] | None = None,
-              force: bool = False, workers: int = 1, progress: bool = True) -> StageReport:
-    """Run one per-object stage over the workspace (all ingested objects by default)."""
+              force: bool = False, workers: int = 1, progress: bool = True, executor: str = "local",
+              ray_address: str | None = None, cpus_per_worker: float = 1.0, gpus_per_worker: float = 0.0) -> StageReport:
+    """Run one per-object stage over the workspace (all ingested objects by default), locally
+    (sequentially, `workers` processes, or threads for server-bound stages) or on Ray."""
     ids = list(object_ids) if object_ids is not None else ws.object_ids()
-    threads = getattr(stage, "object_threads", 1) if workers <= 1 else 1
-    report = drive(stage.name, ids, _ObjectWork(ws, stage, force), workers=workers, threads=threads,
-                   progress=progress)
+    work = _ObjectWork(ws, stage, force)
+    if executor == "ray":
+        from physlabel.stages.ray_executor import drive_ray
+
+        report = drive_ray(stage.name, ids, work, workers=workers, cpus_per_worker=cpus_per_worker,
+                           gpus_per_worker=gpus_per_worker, address=ray_address, progress=progress)
+    else:
+        # object_threads may build the backend (a VLM client): only ever on the local path
+        threads = getattr(stage, "object_threads", 1) if workers <= 1 else 1
+        report = drive(stage.name, ids, work, workers=workers, threads=threads, progress=progress)
     # A stage may add workspace-wide figures (e.g. the query stage: calls, latency, tokens).
     extra = stage.summary(ws) if hasattr(stage, "summary") else {}
     ws.write_report(stage.name, {**report.as_dict(), **extra, "config": stage.config(), "version": __version__,

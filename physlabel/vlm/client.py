@@ -2,12 +2,16 @@
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from physlabel.vlm.base import Completion, VLMBackend, VLMError, VLMRequest
 from physlabel.vlm.cache import CallCache, cache_key
+
+
+_POOL_LOCK = threading.Lock()
 
 
 @dataclass
@@ -34,8 +38,12 @@ class VLMClient:
         self._pool: ThreadPoolExecutor | None = None
 
     def key(self, request: VLMRequest) -> str:
+        params = self.backend.params()
+        extras = getattr(self.backend, "cache_extras", None)
+        if extras is not None:  # inputs beyond image and prompt that determine this backend's answer
+            params = {**params, "extras": extras(request)}
         return cache_key(images=request.images, prompt=request.prompt, prompt_version=self.prompt_version,
-                         backend=self.backend.name, model=self.backend.model, params=self.backend.params())
+                         backend=self.backend.name, model=self.backend.model, params=params)
 
     def ask(self, request: VLMRequest, is_valid: Callable[[str], bool] = lambda _: True) -> CallResult:
         """One call, from the cache when it was made before; an invalid answer is asked again
@@ -68,13 +76,18 @@ class VLMClient:
             self.cache.put(key, {"text": completion.text, "usage": usage, "mock": completion.mock})
         return result
 
-    def ask_many(self, requests: list[VLMRequest], is_valid: Callable[[str], bool] = lambda _: True) -> list[CallResult]:
-        """All requests through the shared pool (at most `backend.concurrency` in flight)."""
-        if self.backend.concurrency <= 1 or len(requests) <= 1:
-            return [self.ask(r, is_valid) for r in requests]
+    def submit(self, request: VLMRequest, is_valid: Callable[[str], bool] = lambda _: True) -> Future:
+        """Queue one call on the shared pool (at most `backend.concurrency` in flight), so a
+        caller can keep composing the next request while this one is on the wire."""
+        if self.backend.concurrency <= 1:
+            future: Future = Future()
+            future.set_result(self.ask(request, is_valid))
+            return future
         if self._pool is None:
-            self._pool = ThreadPoolExecutor(max_workers=self.backend.concurrency, thread_name_prefix="vlm")
-        return list(self._pool.map(lambda r: self.ask(r, is_valid), requests))
+            with _POOL_LOCK:
+                if self._pool is None:
+                    self._pool = ThreadPoolExecutor(max_workers=self.backend.concurrency, thread_name_prefix="vlm")
+        return self._pool.submit(self.ask, request, is_valid)
 
     def __getstate__(self):  # process pools rebuild the thread pool on their side
         state = dict(self.__dict__)

@@ -48,6 +48,10 @@ class MockBackend:
         return {"noise": self.noise, "refine_noise": self.refine_noise, "seed": self.seed,
                 "low_confidence_rate": self.low_confidence_rate}
 
+    def cache_extras(self, request: VLMRequest) -> Any:
+        """The mock answers from its hints (truth, item key), so they belong in the cache key."""
+        return json.loads(json.dumps(request.hints, sort_keys=True, default=str))
+
     def _rng(self, task: str, key: str) -> np.random.Generator:
         digest = hashlib.sha1(f"{self.seed}|{task}|{key}".encode()).hexdigest()
         return np.random.default_rng(int(digest[:16], 16))

@@ -1,0 +1,162 @@
+"""`physlabel eval`: a trained model against shard labels and sparse real measurements.
+
+Dense: ADE, ALDE, APE and MnRE (physlabel.metrics) per property over every valid
+foreground pixel of the split, pooled ("pixels"), and as the mean of per-object means
+("objects", VoMP's aggregation); mass per object from the mean of its views' predictions.
+Sparse (`--points`): measurements at pixel positions of images, NeRF2Physics style.
+
+Points file (CSV with a header; paths relative to the file):
+    image,x,y,property,value,scale
+    mug.png,120,88,friction,0.42,
+    mug.png,130,60,shore,55,D
+`property` is friction or shore; shore values are readings 0-100 on `scale` (A or D) and
+are scored on the 0-200 axis; (x, y) are pixel coordinates of the original image.
+"""
+from __future__ import annotations
+
+import collections
+import csv
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from physlabel.errors import ItemError, UserError
+from physlabel.fsutil import safe_join
+from physlabel.imageio import load_image
+from physlabel.metrics import MetricAccumulator
+from physlabel.physics import hardness_axis
+from physlabel.predict import MAP_NAMES, Predictor, foreground_of
+from physlabel.shards import decode_row, iter_rows, shard_files
+
+
+def evaluate_shards(predictor: Predictor, shards_dir: str | Path, split: str = "test", *, batch_size: int = 8,
+                    progress: bool = True) -> dict[str, Any]:
+    from tqdm import tqdm
+    from physlabel.training.data import resolve_shard_dir
+
+    files = shard_files(resolve_shard_dir(shards_dir), split)
+    if not files:
+        raise UserError(f"no {split} shards under {shards_dir}")
+    pixels = {k: MetricAccumulator() for k in MAP_NAMES}
+    per_object: dict[str, dict[str, MetricAccumulator]] = collections.defaultdict(lambda: {k: MetricAccumulator() for k in MAP_NAMES})
+    masses: dict[str, list[float]] = collections.defaultdict(list)
+    true_mass: dict[str, float] = {}
+    views = 0
+    batch: list[dict[str, Any]] = []
+
+    def flush():
+        nonlocal views
+        decoded = [decode_row(r) for r in batch]
+        preds = predictor.predict([d["image"] for d in decoded], [d["mask"] for d in decoded])
+        for row, d, p in zip(batch, decoded, preds):
+            valid = d["valid"]
+            for k in MAP_NAMES:
+                pixels[k].add(p.maps[k][valid], d[k][valid])
+                per_object[row["object_id"]][k].add(p.maps[k][valid], d[k][valid])
+            masses[row["object_id"]].append(p.mass_kg)
+            if row.get("mass_kg"):
+                true_mass[row["object_id"]] = row["mass_kg"]
+            views += 1
+        batch.clear()
+
+    bar = tqdm(desc=f"eval {split}", unit="view", disable=not progress)
+    for row in iter_rows(files):
+        batch.append(row)
+        if len(batch) >= batch_size:
+            flush()
+            bar.update(batch_size)
+    if batch:
+        n = len(batch)
+        flush()
+        bar.update(n)
+    bar.close()
+    object_means = {}
+    for k in MAP_NAMES:
+        results = [acc[k].result() for acc in per_object.values() if acc[k].n]
+        object_means[k] = {m: _mean([r[m] for r in results]) for m in ("ADE", "ALDE", "APE", "MnRE")}
+        object_means[k]["objects"] = len(results)
+    mass = MetricAccumulator()
+    for obj, preds in masses.items():
+        if obj in true_mass:
+            mass.add([float(np.mean(preds))], [true_mass[obj]])
+    return {"split": split, "views": views, "objects": len(masses),
+            "pixels": {k: a.result() for k, a in pixels.items()}, "objects_mean": object_means,
+            "mass": mass.result(),
+            "aggregation": {"pixels": "plain mean over all valid foreground pixels of the split",
+                            "objects_mean": "mean over objects of per-object pixel means",
+                            "mass": "per object: mean of its views' predicted masses, then mean over objects"},
+            "units": {"friction": "1", "shore": "0-200 axis", "youngs_modulus": "Pa", "density": "kg/m^3", "mass": "kg"}}
+
+
+def _mean(values: list[float | None]) -> float | None:
+    vals = [v for v in values if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def read_points(path: str | Path) -> list[dict[str, Any]]:
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as exc:
+        raise UserError(f"points file {path}: {exc.strerror}") from None
+    points = []
+    for i, r in enumerate(rows, 2):
+        try:
+            prop = r["property"].strip()
+            value = float(r["value"])
+            if prop == "shore":
+                value = float(hardness_axis(value, (r.get("scale") or "").strip() or "A"))
+            elif prop != "friction":
+                raise ValueError(f"property {prop!r} is not friction or shore")
+            points.append({"image": safe_join(path.parent, r["image"].strip()), "x": int(float(r["x"])),
+                           "y": int(float(r["y"])), "property": prop, "value": value, "line": i})
+        except (KeyError, ValueError, TypeError, ItemError) as exc:
+            raise UserError(f"points file {path}, line {i}: {exc}") from None
+    return points
+
+
+def evaluate_points(predictor: Predictor, points_file: str | Path) -> dict[str, Any]:
+    points = read_points(points_file)
+    acc = {"friction": MetricAccumulator(), "shore": MetricAccumulator()}
+    skipped = []
+    by_image: dict[Path, list[dict]] = collections.defaultdict(list)
+    for p in points:
+        by_image[p["image"]].append(p)
+    for image, pts in by_image.items():
+        try:
+            img = load_image(image)
+        except ItemError as exc:
+            skipped += [{"line": p["line"], "reason": str(exc)} for p in pts]
+            continue
+        # score every measured pixel, also ones the foreground estimate missed
+        pred = predictor.predict([img.rgb], [np.ones(img.rgb.shape[:2], bool)])[0]
+        h, w = img.rgb.shape[:2]
+        for p in pts:
+            if not (0 <= p["x"] < w and 0 <= p["y"] < h):
+                skipped.append({"line": p["line"], "reason": f"({p['x']}, {p['y']}) lies outside the {w}x{h} image"})
+                continue
+            acc[p["property"]].add([pred.maps[p["property"]][p["y"], p["x"]]], [p["value"]])
+    return {"points": len(points), "skipped": skipped, **{k: a.result() for k, a in acc.items()},
+            "aggregation": "plain mean over measured points; shore on the 0-200 axis"}
+
+
+def markdown_table(report: dict[str, Any]) -> str:
+    lines = ["| property | aggregation | ADE | ALDE | APE | MnRE | n |", "|---|---|---|---|---|---|---|"]
+    fmt = lambda v: "-" if v is None else f"{v:.4g}"
+    dense = report.get("dense")
+    if dense:
+        for k in MAP_NAMES:
+            p, o = dense["pixels"][k], dense["objects_mean"][k]
+            lines.append(f"| {k} | pixels | {fmt(p['ADE'])} | {fmt(p['ALDE'])} | {fmt(p['APE'])} | {fmt(p['MnRE'])} | {p['n']} |")
+            lines.append(f"| {k} | objects | {fmt(o['ADE'])} | {fmt(o['ALDE'])} | {fmt(o['APE'])} | {fmt(o['MnRE'])} | {o['objects']} |")
+        m = dense["mass"]
+        lines.append(f"| mass (kg) | objects | {fmt(m['ADE'])} | {fmt(m['ALDE'])} | {fmt(m['APE'])} | {fmt(m['MnRE'])} | {m['n']} |")
+    pts = report.get("points")
+    if pts:
+        for k in ("friction", "shore"):
+            r = pts[k]
+            lines.append(f"| {k} | points | {fmt(r['ADE'])} | {fmt(r['ALDE'])} | {fmt(r['APE'])} | {fmt(r['MnRE'])} | {r['n']} |")
+    return "\n".join(lines) + "\n"
