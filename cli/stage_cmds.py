@@ -8,6 +8,7 @@ from physlabel.stages.rasterize import RasterizeConfig, rasterize as rasterize_w
 from physlabel.workspace import Workspace
 
 from physlabel.cli.common import force_option, print_report, quiet_option
+from physlabel.cli.vlm_options import vlm_options
 
 
 def rasterize_options(f):
@@ -38,18 +39,23 @@ def rasterize(ws, labels, shard_size, force, quiet):
 
 
 PIPELINE = ("segment", "query", "refine", "rasterize")
+# The run command forwards these options (of cli/vlm_options.py) to query and refine.
+VLM_FORWARD = ("backend", "url", "model", "dialect", "api_key_env", "concurrency", "rps", "connect_timeout",
+               "read_timeout", "max_retries", "device", "noise", "seed")
 
 
 @click.command("run")
 @click.argument("ws", type=click.Path(file_okay=False))
+@vlm_options
 @force_option
 @quiet_option
 @click.pass_context
-def run(ctx, ws, force, quiet):
-    """Run segment, query, refine and rasterize in order, each with its default options.
+def run(ctx, ws, force, quiet, **vlm):
+    """Run segment, query, refine and rasterize in order.
 
-    Each stage skips what is finished, so `run` also resumes an interrupted pipeline.
-    For non-default options run the stages one by one.
+    The model options below go to query and refine; the other stages use their defaults
+    (run them one by one for other options). Each stage skips what is finished, so `run`
+    also resumes an interrupted pipeline.
     """
     from physlabel.errors import UserError
 
@@ -58,7 +64,13 @@ def run(ctx, ws, force, quiet):
     if missing:
         raise UserError(f"this build has no {', '.join(missing)} stage; run the available stages one by one")
     Workspace.open(ws)
+    model_args: list[str] = []
+    for name in VLM_FORWARD:
+        value = vlm[name]
+        if value is not None:
+            model_args += [f"--{name.replace('_', '-')}", str(value)]
     for name in PIPELINE:
         command = group.get_command(ctx, name)
-        args = [ws] + (["--force"] if force else []) + (["-q"] if quiet else [])
+        args = [ws] + (model_args if name in ("query", "refine") else []) + (["--force"] if force else []) \
+            + (["-q"] if quiet else [])
         command.main(args=args, prog_name=f"physlabel {name}", standalone_mode=False)

@@ -1,4 +1,7 @@
-"""The two kinds of failure: a user's mistake, and one bad item among many."""
+"""The kinds of failure: a user's mistake, one bad item among many, and a workspace that
+cannot take writes."""
+
+import errno as _errno
 
 
 class UserError(Exception):
@@ -10,3 +13,20 @@ class ItemError(Exception):
 
     The message is the reason a person reads in `physlabel status`; keep it one line.
     """
+
+
+class WorkspaceError(UserError):
+    """The workspace itself cannot be written (disk full, read-only, quota): the run stops at
+    once, with finished work intact, instead of failing every remaining item."""
+
+
+# errno values that mean "the destination cannot take writes", not "this item is bad"
+STORAGE_ERRNOS = {_errno.ENOSPC, _errno.EROFS, _errno.EDQUOT}
+
+
+def storage_error(exc: BaseException) -> "WorkspaceError | None":
+    if isinstance(exc, OSError) and exc.errno in STORAGE_ERRNOS:
+        where = f" ({exc.filename})" if exc.filename else ""
+        return WorkspaceError(f"cannot write the workspace: {exc.strerror}{where}; finished objects are kept, "
+                              "free space or fix permissions and rerun to resume")
+    return None

@@ -205,3 +205,19 @@ def test_query_cli_with_mock(cli_run, tmp_path):
     result = cli_run("query", ws.root, "--noise", "0.2", "-q", "--save-panels")
     assert "calls made" in result.output
     assert len(list((ws.root / "objects" / "obj00" / "query").glob("*.jpg"))) == 4
+
+
+def test_identical_calls_in_flight_are_made_once(tmp_path):
+    from physlabel.vlm.base import VLMRequest, build_backend
+    from physlabel.vlm.cache import CallCache
+    from physlabel.vlm.client import VLMClient
+
+    with FakeVLMServer(delay_s=0.3) as server:
+        backend = build_backend("http", url=server.url, model="m", concurrency=4)
+        client = VLMClient(backend, CallCache(tmp_path / "c.sqlite"), prompt_version="query_v1")
+        req = lambda: VLMRequest(images=[b"same-bytes"], prompt="p", schema={}, task="query")
+        futures = [client.submit(req()) for _ in range(4)]
+        results = [fut.result() for fut in futures]
+        assert len(server.requests) == 1
+        assert sum(not r.cached for r in results) == 1 and len({r.text for r in results}) == 1
+        assert client.ask(req()).cached and len(server.requests) == 1

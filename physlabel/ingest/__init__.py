@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from physlabel import __version__
-from physlabel.errors import ItemError, UserError
+from physlabel.errors import ItemError, UserError, storage_error
 from physlabel.ingest.abo import AboLayout
 from physlabel.ingest.abo500 import Abo500Layout
 from physlabel.ingest.common import ingest_object
@@ -48,10 +48,15 @@ class _IngestWork:
                 return SKIPPED, None
             record = ingest_object(ws, self.reader.load_object(object_id), views=self.views)
         except Exception as exc:
+            if (fatal := storage_error(exc)) is not None:
+                raise fatal from None
             reason = describe_exception(exc)
             ws.record_failure("ingest", object_id, reason)
             return FAILED, reason
-        ws.write_record("ingest", object_id, {"version": __version__, **record})
+        try:
+            ws.write_record("ingest", object_id, {"version": __version__, **record})
+        except OSError as exc:
+            raise (storage_error(exc) or exc) from None
         return DONE, None
 
 

@@ -49,6 +49,14 @@ class ClassicalConfig:
     no_depth_edge_weight: float = 0.6
     no_depth_texture_weight: float = 0.5
     no_depth_lightness_weight: float = 0.5
+    # grouping of repeated pieces (four legs, two arms: one physical part, one finish):
+    # regions that do not touch are grouped when their appearance is nearly identical and
+    # their size and shape are alike; 0 disables
+    group_colour: float = 6.0  # max distance of mean (weighted) Lab
+    group_texture: float = 3.0  # max difference of texture (std of weighted L)
+    group_area_ratio: float = 2.5  # max ratio of the pieces' areas
+    group_shape_ratio: float = 2.0  # max ratio of elongation and of width
+    group_max_area: float = 0.15  # pieces larger than this fraction of the foreground stay alone
 
     def colour_only(self) -> "ClassicalConfig":
         return replace(self, threshold=self.no_depth_threshold, edge_weight=self.no_depth_edge_weight,
@@ -191,6 +199,63 @@ class _Graph:
         self._final = self.regions()
         return self.rep
 
+    def group_repeated(self, sp: np.ndarray) -> np.ndarray:
+        """Group regions that do not touch but look alike (mean colour, texture) and have
+        alike size and shape (area, elongation, width from second moments): the repeated
+        pieces of one part. Union-find over the qualifying pairs; returns the new rep."""
+        cfg = self.cfg
+        node, u, v, _ = self._final
+        roots = np.flatnonzero(node[:, 0] > 0)
+        roots = roots[roots > 0]
+        if cfg.group_colour <= 0 or len(roots) < 2:
+            return self.rep
+        h, w = sp.shape
+        lab_root = self.rep[sp].ravel()
+        ys, xs = np.mgrid[0:h, 0:w]
+        xs, ys = xs.ravel().astype(np.float64), ys.ravel().astype(np.float64)
+        n = self.n
+        m = [np.bincount(lab_root, wt, n) for wt in (xs, ys, xs * xs, ys * ys, xs * ys)]
+        area = np.maximum(node[:, 0], 1.0)
+        mx, my = m[0] / area, m[1] / area
+        cxx, cyy, cxy = m[2] / area - mx ** 2, m[3] / area - my ** 2, m[4] / area - mx * my
+        tr, det = cxx + cyy, cxx * cyy - cxy ** 2
+        disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0.0))
+        l1, l2 = tr / 2 + disc, np.maximum(tr / 2 - disc, 1.0 / 12)
+        elong = np.sqrt(l1 / l2)
+        width = np.sqrt(12 * l2)
+        mean = node[:, 1:4] / area[:, None]
+        std = np.sqrt(np.maximum(node[:, 4] / area - mean[:, 0] ** 2, 0.0))
+        total = float(area[roots].sum())
+        r = roots[area[roots] <= cfg.group_max_area * total]
+        if len(r) < 2:
+            return self.rep
+        i, j = np.triu_indices(len(r), 1)
+        a, b = r[i], r[j]
+        ok = ((np.linalg.norm(mean[a] - mean[b], axis=1) <= cfg.group_colour)
+              & (np.abs(std[a] - std[b]) <= cfg.group_texture)
+              & (np.maximum(area[a], area[b]) <= cfg.group_area_ratio * np.minimum(area[a], area[b]))
+              & (np.abs(np.log(elong[a] / elong[b])) <= np.log(cfg.group_shape_ratio))
+              & (np.abs(np.log(width[a] / width[b])) <= np.log(cfg.group_shape_ratio)))
+        adj = set(zip(np.minimum(u, v).tolist(), np.maximum(u, v).tolist()))
+        parent = {int(x): int(x) for x in r}
+
+        def find(x):
+            while parent[x] != x:
+                parent[x] = parent[parent[x]]
+                x = parent[x]
+            return x
+        for x, y in zip(a[ok].tolist(), b[ok].tolist()):
+            if (min(x, y), max(x, y)) in adj:
+                continue
+            rx, ry = find(x), find(y)
+            if rx != ry:
+                parent[max(rx, ry)] = min(rx, ry)
+        lut = np.arange(n)
+        for x in parent:
+            lut[x] = find(x)
+        self.rep = lut[self.rep]
+        return self.rep
+
     def scores(self, root: np.ndarray) -> dict[int, float]:
         """Per final region: how clearly it stands apart (cheapest neighbour cost / 2 thresholds)."""
         _, u, v, cost = self._final
@@ -244,9 +309,10 @@ def segment_classical(rgb: np.ndarray, fg: np.ndarray, depth: np.ndarray | None 
         sp = cut_superpixels(sp, fg_s, cues.cut)
     graph = _Graph(sp, lab, edge, cues, cfg)
     root = graph.merge_all(cfg.threshold)
+    scores = graph.scores(root)
+    root = graph.group_repeated(sp)
     labels = root[sp].astype(np.int32)
     labels[sp == 0] = 0
-    scores = graph.scores(root)
     if scale < 1.0:
         labels = cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
         labels[~fg] = 0

@@ -92,9 +92,13 @@ def paint_view(fg: np.ndarray, parts: np.ndarray, labels: dict[int, PartLabel],
 def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCache) -> list[dict[str, Any]]:
     record = ws.object_record(object_id)
     labels = part_labels(ws, object_id, source)
-    rows = []
+    rows, skipped = [], []
     for view in record["views"]:
-        fg, parts = view_part_map(ws, object_id, view, source)
+        try:
+            fg, parts = view_part_map(ws, object_id, view, source)
+        except ItemError as exc:  # e.g. a view the segmenter could not split: the others go on
+            skipped.append(str(exc))
+            continue
         view_labels = {pid: lab for (v, pid), lab in labels.items() if v == view["name"]}
         index, palette = paint_view(fg, parts, view_labels, physics)
         image_path = ws.object_file(object_id, view["image"])
@@ -102,6 +106,8 @@ def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCac
             object_id=object_id, view=view["name"], split=record["split"], image_bytes=image_path.read_bytes(),
             image_name=f"{object_id}/{image_path.name}", index=index, palette=palette,
             K=view.get("K"), c2w=view.get("c2w"), mass_kg=record.get("mass_kg")))
+    if not rows:
+        raise ItemError(f"no view can be rasterized ({skipped[0] if skipped else 'no views'})")
     return rows
 
 

@@ -20,7 +20,7 @@ from typing import Any, Callable, Iterable, Protocol
 from tqdm import tqdm
 
 from physlabel import __version__
-from physlabel.errors import ItemError
+from physlabel.errors import ItemError, storage_error
 from physlabel.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -117,7 +117,9 @@ class _ObjectWork:
             return SKIPPED, None
         try:
             record = stage.process(ws, object_id)
-        except Exception as exc:  # one bad object never stops the run
+        except Exception as exc:  # one bad object never stops the run; a full disk does
+            if (fatal := storage_error(exc)) is not None:
+                raise fatal from None
             reason = describe_exception(exc)
             if not isinstance(exc, ItemError):
                 log.debug("%s failed on %s:\n%s", stage.name, object_id, traceback.format_exc())
@@ -126,7 +128,10 @@ class _ObjectWork:
             return FAILED, reason
         record = {"stage": stage.name, "version": __version__, "upstream": upstream_fp,
                   "config": stage.config(), **record}
-        ws.write_record(stage.name, object_id, record)
+        try:
+            ws.write_record(stage.name, object_id, record)
+        except OSError as exc:
+            raise (storage_error(exc) or exc) from None
         return DONE, None
 
 

@@ -36,6 +36,8 @@ class VLMClient:
         self.prompt_version = prompt_version
         self.answer_retries = answer_retries
         self._pool: ThreadPoolExecutor | None = None
+        self._lock = threading.Lock()
+        self._inflight: dict[str, Future] = {}  # key -> the first caller's result
 
     def key(self, request: VLMRequest) -> str:
         params = self.backend.params()
@@ -46,14 +48,34 @@ class VLMClient:
                          backend=self.backend.name, model=self.backend.model, params=params)
 
     def ask(self, request: VLMRequest, is_valid: Callable[[str], bool] = lambda _: True) -> CallResult:
-        """One call, from the cache when it was made before; an invalid answer is asked again
-        up to `answer_retries` times, and the last answer is what gets cached and judged."""
+        """One call, from the cache when it was made before; an identical call already in
+        flight is waited for, not repeated. An invalid answer is asked again up to
+        `answer_retries` times, and the last answer is what gets cached and judged."""
         key = self.key(request)
-        if self.cache is not None:
-            hit = self.cache.get(key)
-            if hit is not None:
-                return CallResult(text=hit["text"], cached=True, usage=hit.get("usage", {}),
-                                  latency_s=0.0, attempts=0, mock=hit.get("mock", False))
+        hit = self.cache.get(key) if self.cache is not None else None
+        if hit is not None:
+            return CallResult(text=hit["text"], cached=True, usage=hit.get("usage", {}),
+                              latency_s=0.0, attempts=0, mock=hit.get("mock", False))
+        with self._lock:
+            leader = self._inflight.get(key)
+            if leader is None:
+                self._inflight[key] = mine = Future()
+        if leader is not None:
+            first = leader.result()
+            return CallResult(text=first.text, cached=first.text is not None, usage={}, attempts=0, mock=first.mock,
+                              error_kind=first.error_kind, error=first.error)
+        try:
+            result = self._call(key, request, is_valid)
+            mine.set_result(result)
+            return result
+        except BaseException as exc:
+            mine.set_exception(exc)
+            raise
+        finally:
+            with self._lock:
+                del self._inflight[key]
+
+    def _call(self, key: str, request: VLMRequest, is_valid: Callable[[str], bool]) -> CallResult:
         start = time.perf_counter()
         attempts = 0
         usage: dict[str, int] = {}
@@ -89,7 +111,11 @@ class VLMClient:
                     self._pool = ThreadPoolExecutor(max_workers=self.backend.concurrency, thread_name_prefix="vlm")
         return self._pool.submit(self.ask, request, is_valid)
 
-    def __getstate__(self):  # process pools rebuild the thread pool on their side
+    def __getstate__(self):  # process pools rebuild the thread pool and lock on their side
         state = dict(self.__dict__)
-        state["_pool"] = None
+        state.update(_pool=None, _lock=None, _inflight={})
         return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._lock = threading.Lock()

@@ -7,6 +7,7 @@ Binds to 127.0.0.1 only.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import socket
 import threading
@@ -17,17 +18,23 @@ from typing import Any, Callable
 FAULTS = ("slow", "500", "429", "malformed", "wrong_material", "truncated", "hang")
 
 
-def default_answer(_: dict[str, Any]) -> str:
+def default_answer(body: dict[str, Any]) -> str:
+    """A valid answer for the request's schema: no corrections for a composite, else a part."""
+    schema = body.get("format") or (body.get("response_format") or {}).get("schema") or \
+        ((body.get("response_format") or {}).get("json_schema") or {}).get("schema") or {}
+    if "corrections" in schema.get("properties", {}):
+        return json.dumps({"corrections": []})
     return json.dumps({"material": "plastic", "shore_scale": "D", "shore_min": 60, "shore_max": 70, "confidence": 0.9})
 
 
 class FakeVLMServer:
     def __init__(self, *, answer_fn: Callable[[dict[str, Any]], str] = default_answer, delay_s: float = 0.0,
                  faults: Callable[[int], str | None] | None = None, slow_s: float = 0.5, hang_s: float = 3.0,
-                 retry_after: str = "1"):
+                 retry_after: str = "1", log_path: str | None = None):
         self.answer_fn, self.delay_s, self.faults = answer_fn, delay_s, faults or (lambda i: None)
         self.slow_s, self.hang_s, self.retry_after = slow_s, hang_s, retry_after
         self.requests: list[dict[str, Any]] = []
+        self.log_path = log_path
         self.headers: list[dict[str, str]] = []
         self._count = 0
         self._lock = threading.Lock()
@@ -53,7 +60,11 @@ class FakeVLMServer:
 
             def _handle(self):
                 length = int(self.headers.get("Content-Length", 0))
-                body = json.loads(self.rfile.read(length) or b"{}")
+                raw = self.rfile.read(length) or b"{}"
+                body = json.loads(raw)
+                if server.log_path:
+                    with open(server.log_path, "a") as log:
+                        log.write(hashlib.sha1(raw).hexdigest() + "\n")
                 with server._lock:
                     index = server._count
                     server._count += 1
@@ -127,8 +138,9 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("--delay", type=float, default=0.0, help="seconds before every answer")
+    ap.add_argument("--log", default=None, help="append a hash of every request body to this file")
     args = ap.parse_args()
-    server = FakeVLMServer(delay_s=args.delay)
+    server = FakeVLMServer(delay_s=args.delay, log_path=args.log)
     print(server.url, flush=True)
     server._httpd.serve_forever()
 
