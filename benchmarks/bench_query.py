@@ -52,6 +52,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--concurrency", type=int, default=16)
     ap.add_argument("--delay", type=float, default=0.1)
+    ap.add_argument("--json-out", default=None, help="also write the figures as JSON (benchmarks/run_all.py)")
     args = ap.parse_args()
 
     from physlabel.ingest import ingest
@@ -92,6 +93,9 @@ def main() -> None:
         per_part = (time.perf_counter() - t0) / sum(len(r["answers"]) for _, r in ws.iter_records("query"))
         print(f"overhead: {per_part * 1000:.2f} ms per part for reading views, composing and encoding panels, "
               f"validation, cache and records at {args.size}x{args.size} (target <= 5 ms)")
+        if args.json_out:
+            Path(args.json_out).write_text(json.dumps({"parts_per_s": rate, "ideal_parts_per_s": ideal,
+                                                       "efficiency": rate / ideal, "overhead_ms_per_part": per_part * 1000}))
 
 
 class FixedAnswer:

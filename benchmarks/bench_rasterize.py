@@ -67,6 +67,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--views", type=int, nargs="+", default=[200, 400, 800])
     ap.add_argument("--child", help=argparse.SUPPRESS)
+    ap.add_argument("--json-out", default=None, help="also write the figures as JSON (benchmarks/run_all.py)")
     args = ap.parse_args()
     if args.child:
         return child(args.child)
@@ -89,6 +90,8 @@ def main() -> None:
     for r in results[1:]:
         print(f"peak memory ratio {r['views']}/{base['views']} views: {r['peak_rss_mb'] / base['peak_rss_mb']:.3f}")
     print(f"target: >= 100 views/s on one core -> {'met' if min(r['views_per_s'] for r in results) >= 100 else 'NOT met'}")
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps(results))
 
 
 if __name__ == "__main__":

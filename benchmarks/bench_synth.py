@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 import os
 import subprocess
 import sys
@@ -50,13 +51,18 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--background", default="plain")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json-out", default=None, help="also write the figures as JSON (benchmarks/run_all.py)")
     a = ap.parse_args()
+    figures = []
     print(f"views={a.views} size={a.size}px background={a.background} seed={a.seed} (one core)")
     print(f"{'objects':>8} {'total s':>8} {'s/object':>9} {'ms/view':>8} {'peak RSS MB':>12}")
     for n in a.objects:
         r = run(n, a.views, a.size, a.background, a.seed)
         print(f"{n:>8} {r['seconds']:>8.2f} {r['seconds'] / n:>9.3f} {1000 * r['seconds'] / (n * a.views):>8.1f} "
               f"{r['peak_rss_mb']:>12.0f}")
+        figures.append({"objects": n, "views": a.views, **r})
+    if a.json_out:
+        Path(a.json_out).write_text(json.dumps(figures))
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=3)
     ap.add_argument("--depth", type=int, default=CONFIGS["tiny"].depth, help="aggregator depth of the tiny backbone")
     ap.add_argument("--num-workers", type=int, default=0)
+    ap.add_argument("--json-out", default=None, help="also write the figures as JSON (benchmarks/run_all.py)")
     args = ap.parse_args()
     mcfg = CONFIGS["tiny"].replace(backbone_train="frozen", depth=args.depth)
     with tempfile.TemporaryDirectory() as tmp:
@@ -50,6 +51,9 @@ def main() -> None:
         print(f"images {args.images}, crop {args.crop}, tiny depth {args.depth}: "
               f"epoch {off:.2f} s without cache, {on:.2f} s with cache, ratio {off / on:.2f}x "
               f"(cache fill epoch {results[True][0]:.2f} s)")
+        if args.json_out:
+            Path(args.json_out).write_text(json.dumps({"epoch_s_no_cache": off, "epoch_s_cache": on, "ratio": off / on,
+                                                       "crop": args.crop, "depth": args.depth, "images": args.images}))
 
 
 if __name__ == "__main__":

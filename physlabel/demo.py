@@ -76,8 +76,10 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(), *, echo: Callable[
     step("rasterize", lambda: rasterize(ws, progress=progress))
     scores = score(ws)
     if not (run / "checkpoints" / "latest").exists():
-        tcfg = TrainConfig(epochs=cfg.epochs, crop=cfg.crop, lr=cfg.lr, batch_size=cfg.batch_size, num_workers=0,
-                           progress=progress)
+        train_views = sum(len(ws.object_record(o)["views"]) for o in ws.object_ids()
+                          if ws.object_record(o)["split"] == "train")
+        tcfg = TrainConfig(epochs=cfg.epochs, crop=cfg.crop, lr=cfg.lr, batch_size=max(1, min(cfg.batch_size, train_views)),
+                           num_workers=0, progress=progress)
         step("train", lambda: train(ws_path, run, model_config=CONFIGS["tiny"], train_config=tcfg, report=echo))
     predictor = Predictor(run, device="cpu")
     split = "test" if any((ws_path / "shards" / "data").glob("test-*.parquet")) else "validation"

@@ -57,6 +57,8 @@ class ClassicalConfig:
     group_area_ratio: float = 2.5  # max ratio of the pieces' areas
     group_shape_ratio: float = 2.0  # max ratio of elongation and of width
     group_max_area: float = 0.15  # pieces larger than this fraction of the foreground stay alone
+    group_min_pixels: int = 0  # smaller pieces (fragments) are not grouped
+    group_angle_deg: float = 90.0  # elongated pieces (elongation > 2) must be this parallel
 
     def colour_only(self) -> "ClassicalConfig":
         return replace(self, threshold=self.no_depth_threshold, edge_weight=self.no_depth_edge_weight,
@@ -220,13 +222,15 @@ class _Graph:
         cxx, cyy, cxy = m[2] / area - mx ** 2, m[3] / area - my ** 2, m[4] / area - mx * my
         tr, det = cxx + cyy, cxx * cyy - cxy ** 2
         disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0.0))
-        l1, l2 = tr / 2 + disc, np.maximum(tr / 2 - disc, 1.0 / 12)
+        l2 = np.maximum(tr / 2 - disc, 1.0 / 12)
+        l1 = np.maximum(tr / 2 + disc, l2)
         elong = np.sqrt(l1 / l2)
+        theta = 0.5 * np.arctan2(2 * cxy, cxx - cyy)  # major axis direction
         width = np.sqrt(12 * l2)
         mean = node[:, 1:4] / area[:, None]
         std = np.sqrt(np.maximum(node[:, 4] / area - mean[:, 0] ** 2, 0.0))
         total = float(area[roots].sum())
-        r = roots[area[roots] <= cfg.group_max_area * total]
+        r = roots[(area[roots] <= cfg.group_max_area * total) & (area[roots] >= cfg.group_min_pixels)]
         if len(r) < 2:
             return self.rep
         i, j = np.triu_indices(len(r), 1)
@@ -236,6 +240,8 @@ class _Graph:
               & (np.maximum(area[a], area[b]) <= cfg.group_area_ratio * np.minimum(area[a], area[b]))
               & (np.abs(np.log(elong[a] / elong[b])) <= np.log(cfg.group_shape_ratio))
               & (np.abs(np.log(width[a] / width[b])) <= np.log(cfg.group_shape_ratio)))
+        dth = np.abs(np.angle(np.exp(2j * (theta[a] - theta[b])))) / 2  # 0..pi/2
+        ok &= (np.minimum(elong[a], elong[b]) < 2) | (dth <= np.radians(cfg.group_angle_deg))
         adj = set(zip(np.minimum(u, v).tolist(), np.maximum(u, v).tolist()))
         parent = {int(x): int(x) for x in r}
 
@@ -244,9 +250,11 @@ class _Graph:
                 parent[x] = parent[parent[x]]
                 x = parent[x]
             return x
+        self._dbg = []
         for x, y in zip(a[ok].tolist(), b[ok].tolist()):
             if (min(x, y), max(x, y)) in adj:
                 continue
+            self._dbg.append((x, y, area[x] / total, area[y] / total, elong[x], elong[y], width[x], width[y], (mx[x], my[x]), (mx[y], my[y])))
             rx, ry = find(x), find(y)
             if rx != ry:
                 parent[max(rx, ry)] = min(rx, ry)
