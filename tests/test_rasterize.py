@@ -156,3 +156,15 @@ def test_score_maps_against_ground_truth(tmp_path, cli_run):
     expected = frac_rubber * abs(wood.density.typ - rubber.density.typ)
     assert maps["properties"]["density"]["ADE"] == pytest.approx(expected, rel=1e-6)
     assert out["segmentation"]["mean_best_iou"] == pytest.approx(1.0)
+
+
+def test_outputs_are_readable_by_others(tmp_path):
+    import os
+    import stat
+
+    ws = _workspace(tmp_path, n=1)
+    rasterize(ws, RasterizeConfig(labels="gt"), progress=False)
+    umask = os.umask(0)
+    os.umask(umask)
+    for path in [*shard_files(ws.root / "shards" / "data"), ws.root / "objects" / "obj00" / "object.json"]:
+        assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask, path
