@@ -9,7 +9,7 @@ from physlabel.workspace import Workspace
 
 from physlabel.cli.executor_options import executor_kwargs, executor_options
 from physlabel.cli.common import force_option, print_report, quiet_option, workers_option
-from physlabel.cli.vlm_options import backend_options, vlm_options
+from physlabel.cli.vlm_options import backend_options, pop_vlm_options, vlm_options
 
 
 @click.command("query")
@@ -25,9 +25,8 @@ from physlabel.cli.vlm_options import backend_options, vlm_options
 @workers_option
 @executor_options
 @quiet_option
-def query(ws, backend, url, model, dialect, api_key_env, concurrency, rps, connect_timeout, read_timeout,
-          max_retries, device, noise, seed, min_confidence, panel_size, panel_format, save_panels, prompt_version,
-          force, workers, executor, ray_address, cpus_per_worker, gpus_per_worker, quiet):
+def query(ws, min_confidence, panel_size, panel_format, save_panels, prompt_version, force, workers,
+          executor, ray_address, cpus_per_worker, gpus_per_worker, quiet, **opts):
     """Ask a vision-language model for each part's material and Shore range.
 
     Per (view, part): a three-panel image (whole object | part highlighted | close-up)
@@ -35,8 +34,9 @@ def query(ws, backend, url, model, dialect, api_key_env, concurrency, rps, conne
     WS/cache/vlm-<host>.sqlite, so a rerun never repeats a finished call.
     """
     workspace = Workspace.open(ws)
-    options = backend_options(backend, url, model, dialect, api_key_env, concurrency, rps, connect_timeout,
-                              read_timeout, max_retries, device, noise, seed, table=workspace.materials)
+    vlm = pop_vlm_options(opts)
+    backend = vlm["backend"]
+    options = backend_options(**vlm, table=workspace.materials)
     if backend == "mock":
         click.echo("query: mock backend - answers come from ground truth (or a colour rule), not a model", err=True)
     stage = QueryStage(backend=backend, backend_options=options, min_confidence=min_confidence,

@@ -9,7 +9,7 @@ from physlabel.workspace import Workspace
 
 from physlabel.cli.executor_options import executor_kwargs, executor_options
 from physlabel.cli.common import force_option, print_report, quiet_option, workers_option
-from physlabel.cli.vlm_options import backend_options, vlm_options
+from physlabel.cli.vlm_options import backend_options, pop_vlm_options, vlm_options
 
 
 @click.command("refine")
@@ -25,9 +25,8 @@ from physlabel.cli.vlm_options import backend_options, vlm_options
 @workers_option
 @executor_options
 @quiet_option
-def refine(ws, backend, url, model, dialect, api_key_env, concurrency, rps, connect_timeout, read_timeout,
-           max_retries, device, noise, seed, refine_noise, tile_size, no_composite, prompt_version, preview,
-           force, workers, executor, ray_address, cpus_per_worker, gpus_per_worker, quiet):
+def refine(ws, refine_noise, tile_size, no_composite, prompt_version, preview, force, workers,
+           executor, ray_address, cpus_per_worker, gpus_per_worker, quiet, **opts):
     """Give each physical part one material in all views.
 
     Groups (view, part) pairs into tracks (geometrically with depth and cameras, else by
@@ -36,8 +35,9 @@ def refine(ws, backend, url, model, dialect, api_key_env, concurrency, rps, conn
     whose composite call fails keep their raw labels, marked as not refined.
     """
     workspace = Workspace.open(ws)
-    options = backend_options(backend, url, model, dialect, api_key_env, concurrency, rps, connect_timeout,
-                              read_timeout, max_retries, device, noise, seed, table=workspace.materials)
+    vlm = pop_vlm_options(opts)
+    backend = vlm["backend"]
+    options = backend_options(**vlm, table=workspace.materials)
     if backend == "mock":
         options["refine_noise"] = refine_noise
         click.echo("refine: mock backend - corrections come from ground truth, not a model", err=True)

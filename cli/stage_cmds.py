@@ -8,7 +8,7 @@ from physlabel.stages.rasterize import RasterizeConfig, rasterize as rasterize_w
 from physlabel.workspace import Workspace
 
 from physlabel.cli.common import force_option, print_report, quiet_option
-from physlabel.cli.vlm_options import vlm_options
+from physlabel.cli.vlm_options import VLM_OPTION_NAMES, vlm_options
 
 
 def rasterize_options(f):
@@ -39,9 +39,6 @@ def rasterize(ws, labels, shard_size, force, quiet):
 
 
 PIPELINE = ("segment", "query", "refine", "rasterize")
-# The run command forwards these options (of cli/vlm_options.py) to query and refine.
-VLM_FORWARD = ("backend", "url", "model", "dialect", "api_key_env", "concurrency", "rps", "connect_timeout",
-               "read_timeout", "max_retries", "device", "noise", "seed")
 
 
 @click.command("run")
@@ -65,7 +62,7 @@ def run(ctx, ws, force, quiet, **vlm):
         raise UserError(f"this build has no {', '.join(missing)} stage; run the available stages one by one")
     Workspace.open(ws)
     model_args: list[str] = []
-    for name in VLM_FORWARD:
+    for name in VLM_OPTION_NAMES:  # forwarded to query and refine
         value = vlm[name]
         if value is not None:
             model_args += [f"--{name.replace('_', '-')}", str(value)]

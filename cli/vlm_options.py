@@ -36,8 +36,18 @@ def vlm_options(f):
     return f
 
 
-def backend_options(backend: str, url, model, dialect, api_key_env, concurrency, rps, connect_timeout, read_timeout,
-                    max_retries, device, noise, seed, table=None) -> dict[str, Any]:
+VLM_OPTION_NAMES = ("backend", "url", "model", "dialect", "api_key_env", "concurrency", "rps", "connect_timeout",
+                    "read_timeout", "max_retries", "device", "noise", "seed")
+
+
+def pop_vlm_options(opts: dict[str, Any]) -> dict[str, Any]:
+    """Take the options vlm_options added out of a command's keyword arguments."""
+    return {name: opts.pop(name) for name in VLM_OPTION_NAMES}
+
+
+def backend_options(*, backend: str, url, model, dialect, api_key_env, concurrency, rps, connect_timeout,
+                    read_timeout, max_retries, device, noise, seed, table=None) -> dict[str, Any]:
+    """The keyword arguments of the chosen backend's constructor."""
     if backend == "http":
         return {"url": url, "model": model, "dialect": dialect, "api_key_env": api_key_env, "concurrency": concurrency,
                 "rps": rps, "connect_timeout": connect_timeout, "read_timeout": read_timeout, "max_retries": max_retries}

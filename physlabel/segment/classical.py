@@ -56,9 +56,9 @@ class ClassicalConfig:
     group_texture: float = 3.0  # max difference of texture (std of weighted L)
     group_area_ratio: float = 2.5  # max ratio of the pieces' areas
     group_shape_ratio: float = 2.0  # max ratio of elongation and of width
-    group_max_area: float = 0.15  # pieces larger than this fraction of the foreground stay alone
+    group_max_area: float = 0.05  # pieces larger than this fraction of the foreground stay alone
     group_min_pixels: int = 0  # smaller pieces (fragments) are not grouped
-    group_angle_deg: float = 90.0  # elongated pieces (elongation > 2) must be this parallel
+    group_angle_deg: float = 30.0  # elongated pieces (elongation > 2) must be this parallel
 
     def colour_only(self) -> "ClassicalConfig":
         return replace(self, threshold=self.no_depth_threshold, edge_weight=self.no_depth_edge_weight,
@@ -250,11 +250,9 @@ class _Graph:
                 parent[x] = parent[parent[x]]
                 x = parent[x]
             return x
-        self._dbg = []
         for x, y in zip(a[ok].tolist(), b[ok].tolist()):
             if (min(x, y), max(x, y)) in adj:
                 continue
-            self._dbg.append((x, y, area[x] / total, area[y] / total, elong[x], elong[y], width[x], width[y], (mx[x], my[x]), (mx[y], my[y])))
             rx, ry = find(x), find(y)
             if rx != ry:
                 parent[max(rx, ry)] = min(rx, ry)

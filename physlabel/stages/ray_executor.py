@@ -30,7 +30,7 @@ from typing import Any, Callable
 from tqdm import tqdm
 
 from physlabel.errors import UserError
-from physlabel.stages.runner import DONE, FAILED, StageReport
+from physlabel.stages.runner import FAILED, StageReport, make_tally
 from physlabel.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -131,12 +131,7 @@ def drive_ray(name: str, items: list[Any], work: Callable[[Any], tuple[str, str 
     queue = collections.deque(items)
     next_id = 0
 
-    def tally(status: str, reason: str | None) -> None:
-        report.counts[status] += 1
-        if reason and status == FAILED:
-            report.reasons[reason] += 1
-        bar.update(1)
-        bar.set_postfix(done=report.counts[DONE], failed=report.counts[FAILED], refresh=False)
+    tally = make_tally(report, bar)
 
     def spawn() -> None:
         nonlocal next_id

@@ -68,6 +68,17 @@ def describe_exception(exc: BaseException) -> str:
     return f"unexpected {type(exc).__name__}: {exc}".splitlines()[0][:300]
 
 
+def make_tally(report: StageReport, bar: tqdm) -> Callable[[str, str | None], None]:
+    """Count one item's outcome into the report and the progress bar (shared by executors)."""
+    def tally(status: str, reason: str | None) -> None:
+        report.counts[status] += 1
+        if reason and status == FAILED:
+            report.reasons[reason] += 1
+        bar.update(1)
+        bar.set_postfix(done=report.counts[DONE], failed=report.counts[FAILED], refresh=False)
+    return tally
+
+
 def drive(name: str, items: list[Any], work: Callable[[Any], tuple[str, str | None]], *,
           workers: int = 1, threads: int = 1, progress: bool = True) -> StageReport:
     """Run `work(item) -> (status, reason)` over items: sequentially, in a process pool
@@ -75,14 +86,7 @@ def drive(name: str, items: list[Any], work: Callable[[Any], tuple[str, str | No
     report = StageReport(stage=name)
     start = time.perf_counter()
     bar = tqdm(total=len(items), desc=name, unit="obj", disable=not progress, dynamic_ncols=True)
-
-    def tally(status: str, reason: str | None) -> None:
-        report.counts[status] += 1
-        if reason and status == FAILED:
-            report.reasons[reason] += 1
-        bar.update(1)
-        bar.set_postfix(done=report.counts[DONE], failed=report.counts[FAILED], refresh=False)
-
+    tally = make_tally(report, bar)
     try:
         if (workers <= 1 and threads <= 1) or len(items) <= 1:
             for item in items:
