@@ -36,7 +36,7 @@ class DemoConfig:
     predict_views: int = 4
 
 
-def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(), *, echo: Callable[[str], None] = print,
+def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(), *, echo: Callable[[str], None] = log.info,
              progress: bool = True) -> Path:
     from physlabel.evaluate import evaluate_shards, markdown_table
     from physlabel.ingest import ingest
