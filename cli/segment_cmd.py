@@ -24,8 +24,9 @@ from physlabel.cli.common import force_option, print_report, quiet_option, worke
               help="classical: merge cost (about a Lab distance) where merging stops; higher = fewer parts "
                    "[15 with depth, 9 without].")
 @click.option("--no-depth", is_flag=True, help="classical: ignore depth maps.")
-@click.option("--min-part-area", type=click.FloatRange(0, 1), default=0.004, show_default=True,
-              help="Parts smaller than this fraction of the foreground are absorbed by neighbours.")
+@click.option("--min-part-area", type=click.FloatRange(0, 1), default=None,
+              help="Parts smaller than this fraction of the foreground are absorbed by neighbours "
+                   "[0.001 for classical, 0.004 for sam2].")
 @click.option("--max-parts", type=click.IntRange(1, 65535), default=32, show_default=True, help="Cap on parts per view.")
 @click.option("--preview", is_flag=True, help="Also write objects/<id>/segment/preview.png (parts coloured and numbered).")
 @force_option

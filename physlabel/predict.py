@@ -125,7 +125,7 @@ def regions_of(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
     from physlabel.segment.postprocess import PostConfig, clean_part_map
 
     raw, scores = segment_classical(rgb, mask, None, ClassicalConfig())
-    parts, _ = clean_part_map(raw, mask, PostConfig(), scores)
+    parts, _ = clean_part_map(raw, mask, PostConfig().for_backend("classical"), scores)
     return parts
 
 

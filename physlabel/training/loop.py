@@ -179,7 +179,11 @@ def train(shards: str | Path, out: str | Path, *, model_config: ModelConfig, tra
         report(f"resuming after epoch {start_epoch - 1} from {ck}")
     net: torch.nn.Module = model
     if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+        # A trainable backbone has tokens a single-frame input never uses (the other-frames
+        # camera/register tokens, the mask token); DDP must be told, or it waits for them.
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=model.backbone_mode != "frozen")
 
     train_ds = ShardStream(files=train_files, crop=cfg.crop, norm=norm, split=cfg.train_split, shuffle=True,
                            shuffle_buffer=cfg.shuffle_buffer, seed=cfg.seed, rank=rank, world_size=world)
