@@ -22,7 +22,7 @@ import numpy as np
 
 from physlabel.imageio import load_image
 from physlabel.segment.classical import segment_classical
-from physlabel.segment.postprocess import clean_part_map
+from physlabel.segment.postprocess import PostConfig, clean_part_map
 
 
 def main() -> None:
@@ -50,7 +50,7 @@ def main() -> None:
         K = json.loads(cams.read_text())["views"].get(name, {}).get("K") if cams.is_file() else None
         t0 = time.perf_counter()
         raw, scores = segment_classical(img.rgb, fg, depth, K=K)
-        clean_part_map(raw, fg, scores=scores)
+        clean_part_map(raw, fg, PostConfig().for_backend("classical"), scores=scores)
         times.append(time.perf_counter() - t0)
     print(f"classical: {np.mean(times):.3f} s/view (median {np.median(times):.3f}, max {np.max(times):.3f}) "
           f"over {len(times)} views of {a.size}x{a.size}, 1 thread")

@@ -238,3 +238,59 @@ def test_classical_splits_same_colour_parts_at_concave_crease():
     raw, scores = segment_classical(rgb, fg, depth)
     parts, _ = clean_part_map(raw, fg, scores=scores)
     assert min(_best_ious(gt, parts)) > 0.85
+
+
+def _legs_scene(leg_colours):
+    """A 128 px view: a wide top (one colour) on four separate legs (coloured per leg)."""
+    rng = np.random.default_rng(0)
+    rgb = np.full((128, 128, 3), 245, np.uint8)
+    gt = np.zeros((128, 128), np.int32)
+    rgb[10:60, 4:124] = (200, 60, 50)
+    gt[10:60, 4:124] = 1
+    for k, x in enumerate((10, 42, 80, 112)):  # each leg ~3 % of the object
+        rgb[60:116, x:x + 5] = leg_colours[k]
+        gt[60:116, x:x + 5] = 2 + k
+    rgb = np.clip(rgb.astype(np.int16) + rng.integers(-3, 4, rgb.shape), 0, 255).astype(np.uint8)
+    return rgb, gt > 0, gt
+
+
+def test_classical_groups_repeated_pieces_into_one_part():
+    from physlabel.segment.classical import ClassicalConfig, segment_classical
+
+    rgb, fg, gt = _legs_scene([(40, 90, 160)] * 4)  # four legs of one finish: one part
+    raw, scores = segment_classical(rgb, fg, None)
+    parts, _ = clean_part_map(raw, fg, PostConfig().for_backend("classical"), scores)
+    legs = [np.bincount(parts[gt == g]).argmax() for g in (2, 3, 4, 5)]
+    assert len(set(legs)) == 1 and legs[0] != np.bincount(parts[gt == 1]).argmax()
+    # grouping off: each leg is its own part
+    raw, scores = segment_classical(rgb, fg, None, ClassicalConfig(group_colour=0))
+    parts, _ = clean_part_map(raw, fg, PostConfig().for_backend("classical"), scores)
+    assert len({np.bincount(parts[gt == g]).argmax() for g in (2, 3, 4, 5)}) == 4
+    # two legs of one colour, two of another: two groups, never one
+    rgb, fg, gt = _legs_scene([(40, 90, 160), (40, 160, 60), (40, 90, 160), (40, 160, 60)])
+    raw, scores = segment_classical(rgb, fg, None)
+    parts, _ = clean_part_map(raw, fg, PostConfig().for_backend("classical"), scores)
+    legs = [np.bincount(parts[gt == g]).argmax() for g in (2, 3, 4, 5)]
+    assert legs[0] == legs[2] and legs[1] == legs[3] and legs[0] != legs[1]
+
+
+def test_classical_keeps_different_blobs_apart():
+    from physlabel.segment.classical import segment_classical
+
+    rgb = np.full((96, 96, 3), 245, np.uint8)
+    fg = np.zeros((96, 96), bool)
+    rgb[20:40, 10:30] = (200, 60, 50)
+    rgb[60:80, 60:80] = (40, 90, 160)
+    fg[20:40, 10:30] = fg[60:80, 60:80] = True
+    parts, _ = clean_part_map(*segment_classical(rgb, fg, None)[:1], fg, PostConfig().for_backend("classical"))
+    assert parts[30, 20] != parts[70, 70] and parts[30, 20] > 0 and parts[70, 70] > 0
+
+
+def test_post_config_backend_defaults():
+    classical = PostConfig().for_backend("classical")
+    assert (classical.min_part_area, classical.sliver_width) == (0.001, 0)
+    sam2 = PostConfig().for_backend("sam2")
+    assert (sam2.min_part_area, sam2.sliver_width) == (0.004, 1)
+    assert PostConfig(min_part_area=0.01).for_backend("classical").min_part_area == 0.01  # explicit wins
+    rec = SegmentStage(SegmentConfig()).config()
+    assert rec["post"]["min_part_area"] == 0.001 and rec["post"]["sliver_width"] == 0

@@ -42,6 +42,10 @@ class ClassicalConfig:
     concave_weight: float = 40.0  # ... entirely on concave creases (where parts meet)
     convex_weight: float = -4.0  # ... entirely on convex creases (faces of one part: a bonus)
     crease_deg: float = 30.0  # normal angle at which a crease counts fully (half at 2/3 of it)
+    # texture frame: distance of the regions' mean dominant texture orientation (double-angle
+    # vector weighted by coherence, 0..2): same-finish parts have their own grain direction
+    orient_weight: float = 0.0
+    orient_window: int = 7  # box filter (pixels) of the structure tensor
     work_side: int = 256  # views are segmented at most this many pixels a side
     # without depth (colour and texture only) the stronger colour terms of the earlier,
     # colour-only segmenter do better (synth corpus: 0.58 vs 0.53 mean best-match IoU)
@@ -69,6 +73,22 @@ def _weighted_lab(rgb: np.ndarray, lw: float) -> np.ndarray:
     lab = cv2.cvtColor(rgb.astype(np.float32) / 255.0, cv2.COLOR_RGB2LAB)
     lab[..., 0] *= lw
     return lab
+
+
+def texture_orientation(rgb: np.ndarray, window: int) -> np.ndarray:
+    """Per pixel (h, w, 2): the dominant orientation of the local texture as a double-angle
+    vector (cos 2t, sin 2t) scaled by its coherence (0 = isotropic .. 1 = one direction),
+    from the structure tensor of lightness (Sobel, box filter). Averaging these vectors over
+    a region keeps both the direction and how consistent it is."""
+    L = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    gx = cv2.Sobel(L, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(L, cv2.CV_32F, 0, 1, ksize=3)
+    k = (window, window)
+    jxx = cv2.boxFilter(gx * gx, -1, k)
+    jyy = cv2.boxFilter(gy * gy, -1, k)
+    jxy = cv2.boxFilter(gx * gy, -1, k)
+    tr = jxx + jyy + 1e-3
+    return np.dstack([(jxx - jyy) / tr, 2 * jxy / tr])
 
 
 def superpixels(rgb_smooth: np.ndarray, fg: np.ndarray, n: int) -> np.ndarray:
@@ -126,15 +146,19 @@ class _Graph:
     """Region adjacency graph of superpixels; merging is vectorised (see merge_all)."""
 
     def __init__(self, labels: np.ndarray, lab: np.ndarray, edge: np.ndarray,
-                 cues: PairCues | None, cfg: ClassicalConfig):
+                 cues: PairCues | None, cfg: ClassicalConfig, orient: np.ndarray | None = None):
         n = int(labels.max()) + 1
         flat = labels.ravel()
         self.n = n
         L = lab[..., 0].ravel().astype(np.float64)
-        # per superpixel: area, sum of L, a, b, sum of L^2 (additive, so regions keep exact stats)
+        # per superpixel: area, sum of L, a, b, sum of L^2, sums of the texture orientation
+        # vector (additive, so regions keep exact stats)
+        if orient is None:
+            orient = np.zeros(labels.shape + (2,), np.float32)
         self.node = np.stack([np.bincount(flat, minlength=n).astype(np.float64)]
                              + [np.bincount(flat, lab[..., c].ravel(), n) for c in range(3)]
-                             + [np.bincount(flat, L * L, n)], 1)
+                             + [np.bincount(flat, L * L, n)]
+                             + [np.bincount(flat, orient[..., c].ravel(), n) for c in range(2)], 1)
         a, b = _pairs(labels)
         e = np.concatenate([np.maximum(edge[:, :-1], edge[:, 1:]).ravel(),
                             np.maximum(edge[:-1, :], edge[1:, :]).ravel()]).astype(np.float64)
@@ -173,8 +197,10 @@ class _Graph:
         mean = node[:, 1:4] / area[:, None]
         std = np.sqrt(np.maximum(node[:, 4] / area - mean[:, 0] ** 2, 0.0))
         boundary = (stat @ self.w) / np.maximum(stat[:, 0], 1.0)
+        orient = node[:, 5:7] / area[:, None]
         return (boundary + cfg.colour_weight * np.linalg.norm(mean[u] - mean[v], axis=1)
-                + cfg.texture_weight * np.abs(std[u] - std[v]))
+                + cfg.texture_weight * np.abs(std[u] - std[v])
+                + cfg.orient_weight * np.linalg.norm(orient[u] - orient[v], axis=1))
 
     def merge_all(self, threshold: float) -> np.ndarray:
         """Rounds of merging every pair of regions that are each other's cheapest neighbour
@@ -313,7 +339,8 @@ def segment_classical(rgb: np.ndarray, fg: np.ndarray, depth: np.ndarray | None 
     sp = superpixels(smooth, fg_s, cfg.superpixels)
     if cues is not None:
         sp = cut_superpixels(sp, fg_s, cues.cut)
-    graph = _Graph(sp, lab, edge, cues, cfg)
+    orient = texture_orientation(rgb_s, cfg.orient_window) if cfg.orient_weight else None
+    graph = _Graph(sp, lab, edge, cues, cfg, orient)
     root = graph.merge_all(cfg.threshold)
     scores = graph.scores(root)
     root = graph.group_repeated(sp)

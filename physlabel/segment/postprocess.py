@@ -8,19 +8,32 @@ smallest into their neighbours; ids are renumbered 1..n by decreasing area.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 import cv2
 import numpy as np
 
 
+# per backend defaults of the fields left None: the classical segmenter's thin parts
+# (legs, stems 2-3 px at 256 px) survive only with a small minimum area and no sliver test
+BACKEND_POST_DEFAULTS = {"sam2": {"min_part_area": 0.004, "sliver_width": 1},
+                         "classical": {"min_part_area": 0.001, "sliver_width": 0}}
+
+
 @dataclass(frozen=True)
 class PostConfig:
-    min_part_area: float = 0.004  # fraction of the foreground (and at least min_part_pixels)
+    min_part_area: float | None = None  # fraction of the foreground (and at least min_part_pixels);
+    # None: the backend's default (sam2 0.004, classical 0.001)
     min_part_pixels: int = 16
     max_parts: int = 32
-    sliver_width: int = 1  # a part that an opening of this radius removes (>85 %) is a sliver
+    sliver_width: int | None = None  # a part that an opening of this radius removes (>85 %) is a
+    # sliver; 0 = no sliver test; None: the backend's default (sam2 1, classical 0)
+
+    def for_backend(self, backend: str) -> "PostConfig":
+        """This config with the None fields set to the backend's defaults (sam2's for others)."""
+        defaults = BACKEND_POST_DEFAULTS.get(backend, BACKEND_POST_DEFAULTS["sam2"])
+        return replace(self, **{k: v for k, v in defaults.items() if getattr(self, k) is None})
 
 
 def masks_to_labels(masks: Sequence[np.ndarray], scores: Sequence[float], fg: np.ndarray) -> tuple[np.ndarray, dict[int, float]]:
@@ -129,6 +142,7 @@ def renumber(labels: np.ndarray) -> np.ndarray:
 def clean_part_map(labels: np.ndarray, fg: np.ndarray, cfg: PostConfig = PostConfig(),
                    scores: dict[int, float] | None = None) -> tuple[np.ndarray, list[dict]]:
     """Raw labels (may leave foreground uncovered) -> clean part map and per-part info."""
+    cfg = cfg.for_backend("sam2")  # fields still None: the sam2 (original) defaults
     fg = fg.astype(bool)
     raw = np.where(fg, labels, 0).astype(np.int32)
     if not raw.any():

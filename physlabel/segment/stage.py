@@ -77,7 +77,7 @@ def segment_view(ws: Workspace, object_id: str, view: dict, cfg: SegmentConfig, 
         raw, scores = backend(rgb, fg, depth, K=view.get("K"))  # normals need the intrinsics
     else:
         raw, scores = backend(rgb, fg, depth)
-    parts, info = clean_part_map(raw, fg, cfg.post, scores)
+    parts, info = clean_part_map(raw, fg, cfg.post.for_backend(cfg.effective_backend), scores)
     folder = ws.object_dir(object_id) / "segment"
     atomic_write_bytes(folder / f"{name}.parts.png", write_label_png(parts))
     atomic_write_bytes(folder / f"{name}.fg.png", write_label_png(fg.astype(np.uint8) * 255))
@@ -94,7 +94,8 @@ class SegmentStage:
 
     def config(self) -> dict[str, Any]:
         backend = self.cfg.effective_backend
-        out: dict[str, Any] = {"backend": backend, "post": asdict(self.cfg.post), "use_depth": self.cfg.use_depth}
+        out: dict[str, Any] = {"backend": backend, "post": asdict(self.cfg.post.for_backend(backend)),
+                               "use_depth": self.cfg.use_depth}
         out[backend] = asdict(self.cfg.classical if backend == "classical" else self.cfg.sam2)
         return out
 
