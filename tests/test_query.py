@@ -221,3 +221,10 @@ def test_identical_calls_in_flight_are_made_once(tmp_path):
         assert len(server.requests) == 1
         assert sum(not r.cached for r in results) == 1 and len({r.text for r in results}) == 1
         assert client.ask(req()).cached and len(server.requests) == 1
+
+
+def test_missing_local_model_stops_with_one_line(cli_run, tmp_path):
+    ws = _ws(tmp_path, n=2, views=1)
+    result = cli_run("query", ws.root, "--backend", "local", "--model", tmp_path / "no-such-model", "-q", ok=False)
+    assert result.exit_code == 2 and "does not exist" in result.output and "Traceback" not in result.output
+    assert not ws.failures("query")  # misuse is not a per-object failure

@@ -20,7 +20,7 @@ from typing import Any, Callable, Iterable, Protocol
 from tqdm import tqdm
 
 from physlabel import __version__
-from physlabel.errors import ItemError, storage_error
+from physlabel.errors import ItemError, UserError, storage_error
 from physlabel.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -121,6 +121,8 @@ class _ObjectWork:
             return SKIPPED, None
         try:
             record = stage.process(ws, object_id)
+        except UserError:
+            raise  # misuse (e.g. a model folder that does not exist) stops the run with its message
         except Exception as exc:  # one bad object never stops the run; a full disk does
             if (fatal := storage_error(exc)) is not None:
                 raise fatal from None
