@@ -209,6 +209,8 @@ def drive_ray(name: str, items: list[Any], work: Callable[[Any], tuple[str, str 
             number, item = running.pop(ref)
             try:
                 status, reason = ray.get(ref)
+            except UserError as exc:  # misuse raised inside a worker (Ray's error is also a UserError)
+                raise UserError(_first_line(exc)) from None
             except RayActorError as exc:
                 if getattr(exc, "actor_init_failed", False):
                     raise UserError(f"{name}: the Ray worker could not load the stage: {_first_line(exc)}") from None
