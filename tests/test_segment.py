@@ -294,3 +294,38 @@ def test_post_config_backend_defaults():
     assert PostConfig(min_part_area=0.01).for_backend("classical").min_part_area == 0.01  # explicit wins
     rec = SegmentStage(SegmentConfig()).config()
     assert rec["post"]["min_part_area"] == 0.001 and rec["post"]["sliver_width"] == 0
+
+
+def _stripes_view(size=128):
+    """Two same-colour parts on one flat plane (a coplanar joint in the middle): the left
+    one striped vertically, the right one horizontally, as two wooden boards of one finish
+    whose grain runs in different directions."""
+    rng = np.random.default_rng(0)
+    fg = np.zeros((size, size), bool)
+    fg[16:112, 16:112] = True
+    yy, xx = np.mgrid[0:size, 0:size]
+    stripes = np.where(xx < 64, np.sin(2 * np.pi * xx / 4), np.sin(2 * np.pi * yy / 4))
+    shade = 1 + 0.15 * stripes + rng.normal(0, 0.02, (size, size))
+    rgb = np.full((size, size, 3), 230, np.uint8)
+    rgb[fg] = np.clip(np.array([150, 110, 70]) * shade[fg][:, None], 0, 255).astype(np.uint8)
+    depth = np.where(fg, 2.0, 0).astype(np.float32)
+    K = np.array([[256.0, 0, 63.5], [0, 256.0, 63.5], [0, 0, 1]])
+    gt = np.zeros((size, size), np.uint16)
+    gt[16:112, 16:64] = 1
+    gt[16:112, 64:112] = 2
+    return rgb, fg, depth, K, gt
+
+
+def test_texture_orientation_splits_same_finish_parts_at_flat_joint():
+    from physlabel.segment.classical import ClassicalConfig, segment_classical, texture_orientation
+
+    rgb, fg, depth, K, gt = _stripes_view()
+    o = texture_orientation(rgb, 5)
+    assert o[40:90, 25:55, 0].mean() > 0.8 and o[40:90, 75:105, 0].mean() < -0.8  # cos 2t: x vs y gradients
+    raw, scores = segment_classical(rgb, fg, depth, K=K)
+    parts, _ = clean_part_map(raw, fg, PostConfig().for_backend("classical"), scores)
+    assert min(_best_ious(gt, parts)) > 0.85
+    # without the cue colour, texture strength and geometry see one part
+    raw, scores = segment_classical(rgb, fg, depth, ClassicalConfig(orient_weight=0), K=K)
+    parts, _ = clean_part_map(raw, fg, PostConfig().for_backend("classical"), scores)
+    assert len(np.unique(parts[fg])) == 1

@@ -14,7 +14,9 @@
    shading on one part does not split it), plus the mean depth-discontinuity, concave
    crease and convex crease strengths along the boundary. Concave creases (where two
    parts meet: the normals across the boundary point towards each other) and depth jumps
-   cost much more than convex ones (the faces of one box-shaped part).
+   cost much more than convex ones (the faces of one box-shaped part). The distance of
+   the regions' mean texture orientation (structure tensor) adds a cost too: each part's
+   texture has its own frame, so same-finish parts usually differ in grain direction.
 5. Greedy merging of the cheapest pair until the cheapest costs more than the threshold;
    boundary sums are additive, so merged regions keep exact statistics.
 The raw labels then go through the shared post-processing (postprocess.py).
@@ -33,7 +35,7 @@ from physlabel.segment.postprocess import fill_nearest
 @dataclass(frozen=True)
 class ClassicalConfig:
     superpixels: int = 400
-    threshold: float = 15.0  # merge cost (about a Lab chroma distance) at which merging stops, with depth
+    threshold: float = 18.0  # merge cost (about a Lab chroma distance) at which merging stops, with depth
     edge_weight: float = 0.2
     colour_weight: float = 1.0
     texture_weight: float = 0.1
@@ -44,8 +46,8 @@ class ClassicalConfig:
     crease_deg: float = 30.0  # normal angle at which a crease counts fully (half at 2/3 of it)
     # texture frame: distance of the regions' mean dominant texture orientation (double-angle
     # vector weighted by coherence, 0..2): same-finish parts have their own grain direction
-    orient_weight: float = 0.0
-    orient_window: int = 7  # box filter (pixels) of the structure tensor
+    orient_weight: float = 12.0
+    orient_window: int = 5  # box filter (pixels) of the structure tensor
     work_side: int = 256  # views are segmented at most this many pixels a side
     # without depth (colour and texture only) the stronger colour terms of the earlier,
     # colour-only segmenter do better (synth corpus: 0.58 vs 0.53 mean best-match IoU)
@@ -53,6 +55,7 @@ class ClassicalConfig:
     no_depth_edge_weight: float = 0.6
     no_depth_texture_weight: float = 0.5
     no_depth_lightness_weight: float = 0.5
+    no_depth_orient_weight: float = 0.0  # with threshold 9 the orientation cue over-splits JPEG noise
     # grouping of repeated pieces (four legs, two arms: one physical part, one finish):
     # regions that do not touch are grouped when their appearance is nearly identical and
     # their size and shape are alike; 0 disables
@@ -66,7 +69,8 @@ class ClassicalConfig:
 
     def colour_only(self) -> "ClassicalConfig":
         return replace(self, threshold=self.no_depth_threshold, edge_weight=self.no_depth_edge_weight,
-                       texture_weight=self.no_depth_texture_weight, lightness_weight=self.no_depth_lightness_weight)
+                       texture_weight=self.no_depth_texture_weight, lightness_weight=self.no_depth_lightness_weight,
+                       orient_weight=self.no_depth_orient_weight)
 
 
 def _weighted_lab(rgb: np.ndarray, lw: float) -> np.ndarray:
