@@ -30,6 +30,7 @@ def main() -> None:
     ap.add_argument("corpus", nargs="?")
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--views", type=int, default=8)
+    ap.add_argument("--json-out", default=None, help="also write the figures as JSON (benchmarks/run_all.py)")
     a = ap.parse_args()
     cv2.setNumThreads(1)
     corpus = a.corpus
@@ -54,6 +55,8 @@ def main() -> None:
         times.append(time.perf_counter() - t0)
     print(f"classical: {np.mean(times):.3f} s/view (median {np.median(times):.3f}, max {np.max(times):.3f}) "
           f"over {len(times)} views of {a.size}x{a.size}, 1 thread")
+    if a.json_out:
+        Path(a.json_out).write_text(json.dumps({"s_per_view": float(np.mean(times)), "views": len(times), "size": a.size}))
 
 
 if __name__ == "__main__":
