@@ -19,6 +19,7 @@ from typing import Any, Sequence
 import torch
 from torch import nn
 
+from physlabel.errors import UserError
 from physlabel.model.aggregator import Aggregator
 from physlabel.model.coupling import build_coupling
 from physlabel.model.decoder import IndependentDecoders, SharedDecoder
@@ -122,7 +123,7 @@ class TimmDinoBackbone(nn.Module):
         try:
             import timm
         except ImportError as exc:  # optional extra: pip install 'physlabel[timm]'
-            raise ImportError("the dinov2 backbone needs timm: pip install 'physlabel[timm]'") from exc
+            raise UserError("the dinov2 backbone needs timm: pip install 'physlabel[timm]'") from None
         # pretrained=False: never download; weights are loaded from --weights afterwards.
         self.vit = timm.create_model(config.timm_name, pretrained=False, num_classes=0,
                                      img_size=config.pos_embed_size, dynamic_img_size=True)
