@@ -21,8 +21,9 @@ import threading
 import time
 from typing import Any
 
-import requests
-from requests.adapters import HTTPAdapter
+import json
+import urllib3
+from urllib3.exceptions import HTTPError as TransportError, TimeoutError as TransportTimeout
 
 from physlabel.errors import UserError
 from physlabel.vlm.base import Completion, VLMError, VLMRequest
@@ -86,33 +87,39 @@ class HttpBackend:
         self.max_tokens, self.temperature = max_tokens, temperature
         self.api_key_env = api_key_env
         self._limiter = RateLimiter(rps)
-        self._local = threading.local()
+        self._http: urllib3.PoolManager | None = None
+        self._http_lock = threading.Lock()
 
     def params(self) -> dict[str, Any]:
         return {"dialect": self.dialect, "temperature": self.temperature, "max_tokens": self.max_tokens}
 
-    def __getstate__(self):
+    def __getstate__(self):  # connections and locks are rebuilt in the receiving process
         state = dict(self.__dict__)
-        state.pop("_local", None)
-        state["_limiter"] = RateLimiter(1.0 / self._limiter.interval if self._limiter.interval else None)
+        state.update(_http=None, _http_lock=None,
+                     _limiter=RateLimiter(1.0 / self._limiter.interval if self._limiter.interval else None))
         return state
 
     def __setstate__(self, state):
         self.__dict__.update(state)
-        self._local = threading.local()
+        self._http_lock = threading.Lock()
 
-    def _session(self) -> requests.Session:
-        session = getattr(self._local, "session", None)
-        if session is None:
-            session = requests.Session()
-            adapter = HTTPAdapter(pool_connections=1, pool_maxsize=self.concurrency)
-            session.mount("http://", adapter)
-            session.mount("https://", adapter)
-            key = os.environ.get(self.api_key_env)
-            if key:
-                session.headers["Authorization"] = f"Bearer {key}"
-            self._local.session = session
-        return session
+    def _pool(self) -> urllib3.PoolManager:
+        """One thread-safe connection pool (keep-alive, `concurrency` connections); urllib3
+        directly, because requests' per-call overhead showed in the client's throughput."""
+        if self._http is None:
+            with self._http_lock:
+                if self._http is None:
+                    self._http = urllib3.PoolManager(
+                        maxsize=self.concurrency, retries=False,
+                        timeout=urllib3.Timeout(connect=self.timeout[0], read=self.timeout[1]))
+        return self._http
+
+    def _headers(self) -> dict[str, str]:
+        headers = {"Content-Type": "application/json"}
+        key = os.environ.get(self.api_key_env)  # read per call, never kept on the object
+        if key:
+            headers["Authorization"] = f"Bearer {key}"
+        return headers
 
     # --- payloads per dialect -------------------------------------------------------------
     def _endpoint_and_payload(self, req: VLMRequest) -> tuple[str, dict[str, Any]]:
@@ -152,30 +159,33 @@ class HttpBackend:
     # --- the call with retries ------------------------------------------------------------
     def complete(self, request: VLMRequest) -> Completion:
         url, payload = self._endpoint_and_payload(request)
+        body = json.dumps(payload).encode()
         start = time.perf_counter()
         last_kind, last_msg = "connection", ""
         for attempt in range(1, self.max_retries + 2):
             self._limiter.wait()
             wait: float | None = None
             try:
-                resp = self._session().post(url, json=payload, timeout=self.timeout)
-                if resp.status_code == 429:
+                resp = self._pool().request("POST", url, body=body, headers=self._headers())
+                status = resp.status
+                if status == 429:
                     last_kind, last_msg = "http_429", "rate limited (HTTP 429)"
                     wait = retry_after_seconds(resp.headers.get("Retry-After"))
-                elif resp.status_code >= 500:
-                    last_kind, last_msg = "http_5xx", f"server error (HTTP {resp.status_code})"
-                elif resp.status_code >= 400:
-                    raise VLMError("http_4xx", f"request refused (HTTP {resp.status_code}): {resp.text[:200]}", attempt)
+                elif status >= 500:
+                    last_kind, last_msg = "http_5xx", f"server error (HTTP {status})"
+                elif status >= 400:
+                    snippet = resp.data[:200].decode("utf-8", "replace")
+                    raise VLMError("http_4xx", f"request refused (HTTP {status}): {snippet}", attempt)
                 else:
                     try:
-                        text, usage = self._parse(resp.json())
+                        text, usage = self._parse(json.loads(resp.data))
                     except (ValueError, KeyError, IndexError, TypeError) as exc:
                         last_kind, last_msg = "bad_response", f"unusable response body ({type(exc).__name__})"
                     else:
                         return Completion(text=text, usage=usage, latency_s=time.perf_counter() - start, attempts=attempt)
-            except requests.Timeout:
+            except TransportTimeout:
                 last_kind, last_msg = "timeout", f"no answer within {self.timeout[1]:g} s"
-            except (requests.ConnectionError, requests.exceptions.ChunkedEncodingError) as exc:
+            except TransportError as exc:  # refused, reset, truncated body
                 last_kind, last_msg = "connection", f"connection failed ({type(exc).__name__})"
             if attempt > self.max_retries:
                 break
