@@ -125,10 +125,7 @@ class QueryStage(VLMStage):
             except (ItemError, OSError) as exc:
                 failed.append({"view": view["name"], "reason": str(exc)})
                 continue
-            truth, gt_map = {}, None
-            if mock and gt_parts and view.get("gt_parts"):
-                gt_map = read_label_png(ws.object_file(object_id, view["gt_parts"]))
-                truth = majority_gt_material(gt_map, parts, {int(k): v["material"] for k, v in gt_parts.items()})
+            hints_for = self._mock_hints(ws, object_id, view, rgb, parts, gt_parts) if mock else (lambda pid: {})
             composer = PanelComposer(rgb, parts, foreground=fg, panel=self.panel_size)
             counts = np.bincount(parts.ravel())
             for pid in np.flatnonzero(counts).tolist():
@@ -139,18 +136,30 @@ class QueryStage(VLMStage):
                 if self.save_panels:
                     ext = "png" if self.panel_format == "png" else "jpg"
                     atomic_write_bytes(ws.object_dir(object_id) / "query" / f"{view['name']}_p{pid}.{ext}", data)
-                hints: dict[str, Any] = {}
-                if mock:  # what only the mock may know; a real model gets the image and the prompt
-                    hints = {"key": f"{object_id}/{view['name']}/{pid}",
-                             "mean_rgb": [round(c, 1) for c in cv2.mean(rgb, mask=(parts == pid).astype(np.uint8))[:3]]}
-                    if pid in truth:
-                        hints["truth"] = truth[pid]
-                        gt_part = _gt_part_for(gt_parts, truth[pid], gt_map, parts, pid)
-                        if gt_part:
-                            hints["truth_shore"], hints["truth_scale"] = gt_part.get("shore"), gt_part.get("shore_scale")
                 yield ({"view": view["name"], "part": pid},
                        VLMRequest(images=[data], mime=mime, prompt=prompt, schema=schema, task="query",
-                                  choices={"material": vocabulary}, hints=hints))
+                                  choices={"material": vocabulary}, hints=hints_for(pid)))
+
+    @staticmethod
+    def _mock_hints(ws: Workspace, object_id: str, view: dict, rgb: np.ndarray, parts: np.ndarray,
+                    gt_parts: dict | None):
+        """part id -> what only the mock backend may know (ground truth, a stable key, the mean
+        colour); a real model gets the image and the prompt alone."""
+        truth, gt_map = {}, None
+        if gt_parts and view.get("gt_parts"):
+            gt_map = read_label_png(ws.object_file(object_id, view["gt_parts"]))
+            truth = majority_gt_material(gt_map, parts, {int(k): v["material"] for k, v in gt_parts.items()})
+
+        def hints(pid: int) -> dict[str, Any]:
+            out: dict[str, Any] = {"key": f"{object_id}/{view['name']}/{pid}",
+                                   "mean_rgb": [round(c, 1) for c in cv2.mean(rgb, mask=(parts == pid).astype(np.uint8))[:3]]}
+            if pid in truth:
+                out["truth"] = truth[pid]
+                gt_part = _gt_part_for(gt_parts, truth[pid], gt_map, parts, pid)
+                if gt_part:
+                    out["truth_shore"], out["truth_scale"] = gt_part.get("shore"), gt_part.get("shore_scale")
+            return out
+        return hints
 
     def process(self, ws: Workspace, object_id: str) -> dict[str, Any]:
         client = self.client_for(ws)
