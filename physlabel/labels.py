@@ -115,3 +115,14 @@ def majority_gt_material(gt: np.ndarray, pred: np.ndarray, gt_material: dict[int
         if votes:
             out[int(p)] = votes.most_common(1)[0][0]
     return out
+
+
+def gt_truth_of_parts(ws: Workspace, object_id: str, view: dict[str, Any],
+                      parts: np.ndarray) -> tuple[dict[int, str], np.ndarray | None]:
+    """Per predicted part of one view, its ground-truth material (majority of its pixels),
+    and the view's ground-truth part map; ({}, None) without ground truth."""
+    gt_parts = (ws.object_record(object_id).get("gt") or {}).get("parts")
+    if not gt_parts or not view.get("gt_parts"):
+        return {}, None
+    gt_map = read_label_png(ws.object_file(object_id, view["gt_parts"]))
+    return majority_gt_material(gt_map, parts, {int(k): v["material"] for k, v in gt_parts.items()}), gt_map

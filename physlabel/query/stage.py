@@ -18,7 +18,7 @@ import numpy as np
 from physlabel.errors import ItemError, UserError
 from physlabel.fsutil import atomic_write_bytes
 from physlabel.imageio import load_mask, read_label_png, read_rgb
-from physlabel.labels import majority_gt_material
+from physlabel.labels import gt_truth_of_parts
 from physlabel.query.panels import PanelComposer, encode
 from physlabel.vlm.base import VLMRequest, build_backend
 from physlabel.vlm.cache import CallCache
@@ -145,10 +145,7 @@ class QueryStage(VLMStage):
                     gt_parts: dict | None):
         """part id -> what only the mock backend may know (ground truth, a stable key, the mean
         colour); a real model gets the image and the prompt alone."""
-        truth, gt_map = {}, None
-        if gt_parts and view.get("gt_parts"):
-            gt_map = read_label_png(ws.object_file(object_id, view["gt_parts"]))
-            truth = majority_gt_material(gt_map, parts, {int(k): v["material"] for k, v in gt_parts.items()})
+        truth, gt_map = gt_truth_of_parts(ws, object_id, view, parts)
 
         def hints(pid: int) -> dict[str, Any]:
             out: dict[str, Any] = {"key": f"{object_id}/{view['name']}/{pid}",

@@ -8,7 +8,7 @@ import numpy as np
 from physlabel.errors import ItemError, UserError
 from physlabel.fsutil import atomic_write_bytes
 from physlabel.imageio import read_label_png, read_rgb
-from physlabel.labels import ACCEPTED
+from physlabel.labels import ACCEPTED, gt_truth_of_parts
 from physlabel.query.panels import encode
 from physlabel.query.stage import VLMStage
 from physlabel.refine.composite import build_composite, parse_corrections, refine_schema
@@ -105,19 +105,11 @@ class RefineStage(VLMStage):
         """Ground truth for the mock backend only (never sent to a real model)."""
         if self.client.backend.name != "mock":
             return {}
-        from physlabel.labels import majority_gt_material
-        record = ws.object_record(object_id)
-        gt_parts = (record.get("gt") or {}).get("parts")
+        by_name = {v["name"]: v for v in ws.object_record(object_id)["views"]}
         truth: dict[tuple[str, int], str] = {}
-        if gt_parts:
-            by_name = {v["name"]: v for v in record["views"]}
-            materials = {int(k): v["material"] for k, v in gt_parts.items()}
-            for view in views:
-                entry = by_name[view.name]
-                if entry.get("gt_parts"):
-                    gt = read_label_png(ws.object_file(object_id, entry["gt_parts"]))
-                    for p, m in majority_gt_material(gt, view.parts, materials).items():
-                        truth[(view.name, p)] = m
+        for view in views:
+            for p, m in gt_truth_of_parts(ws, object_id, by_name[view.name], view.parts)[0].items():
+                truth[(view.name, p)] = m
         tag_of = {v.name: f"V{k}" for k, v in enumerate(views)}
         return {"key": object_id, "labels": [{"view": tag_of[v], "part": p, "material": a["material"],
                                               "truth": truth.get((v, p))} for (v, p), a in sorted(raw.items())]}
