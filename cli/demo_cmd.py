@@ -14,9 +14,11 @@ from physlabel.cli.common import quiet_option
 @click.option("--noise", type=click.FloatRange(0, 1), default=0.3, show_default=True, help="Mock VLM's wrong-material rate.")
 @click.option("--epochs", type=click.IntRange(1), default=6, show_default=True)
 @click.option("--crop", type=click.IntRange(14), default=112, show_default=True, help="Training resolution (multiple of 14).")
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Training learning rate [the demo's default].")
 @click.option("--seed", type=int, default=0, show_default=True)
 @quiet_option
-def demo(out, objects, views, size, noise, epochs, crop, seed, quiet):
+def demo(out, objects, views, size, noise, epochs, crop, lr, seed, quiet):
     """Run the whole system on synthetic data and write OUT/report.html.
 
     synth -> ingest -> segment -> query (mock VLM) -> refine -> rasterize -> train (tiny)
@@ -25,6 +27,7 @@ def demo(out, objects, views, size, noise, epochs, crop, seed, quiet):
     """
     from physlabel.demo import DemoConfig, run_demo
 
-    cfg = DemoConfig(objects=objects, views=views, size=size, noise=noise, epochs=epochs, crop=crop, seed=seed)
+    cfg = DemoConfig(objects=objects, views=views, size=size, noise=noise, epochs=epochs, crop=crop, seed=seed,
+                     **({"lr": lr} if lr else {}))
     report = run_demo(out, cfg, echo=click.echo, progress=not quiet)
     click.echo(f"report: {report.resolve()}")
