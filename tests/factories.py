@@ -1,4 +1,4 @@
-"""Small source trees for the tests, built from scratch (no downloads, no ../shared)."""
+"""Small source trees for the tests, built from scratch (no downloads, no reference files)."""
 from __future__ import annotations
 
 import gzip
