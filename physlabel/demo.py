@@ -148,7 +148,7 @@ def _html(ws, run: Path, scores: dict, metrics: dict, table: str, predictions: l
         panels = sorted((d / "query").glob("*.jpg"))[:2]
         parts.append(f"<h3>{html.escape(object_id)}</h3><p>segmentation</p>{_img(d / 'segment' / 'preview.png', 900)}"
                      f"<p>query images (whole | part | close-up)</p>{''.join(_img(p, 440) for p in panels)}"
-                     f"<p>refined materials (* = changed by refinement)</p>{_img(d / 'refine' / 'result.png', 900)}")
+                     f"<p>final materials (* = set by refinement: vote or correction)</p>{_img(d / 'refine' / 'result.png', 900)}")
     parts.append(f"<h2>Training (tiny backbone)</h2>{_img(run / 'curves.png', 900)}")
     parts.append(f"<h2>Metrics on the {html.escape(metrics['split'])} split</h2>{_md_to_html(table)}"
                  f"<p>{html.escape(metrics['aggregation']['pixels'])}; objects: {html.escape(metrics['aggregation']['objects_mean'])}.</p>")
