@@ -329,3 +329,20 @@ def test_texture_orientation_splits_same_finish_parts_at_flat_joint():
     raw, scores = segment_classical(rgb, fg, depth, ClassicalConfig(orient_weight=0), K=K)
     parts, _ = clean_part_map(raw, fg, PostConfig().for_backend("classical"), scores)
     assert len(np.unique(parts[fg])) == 1
+
+
+def test_orientation_term_trusts_small_regions_less():
+    """A few pixels always look coherent: the orientation cost of a tiny fragment against
+    a large region is scaled down (a / (a + orient_area)), that of two large regions is not."""
+    from physlabel.segment.classical import ClassicalConfig, _Graph
+    cfg = ClassicalConfig()
+    g = object.__new__(_Graph)
+    g.cfg = cfg
+    # area, L, a, b sums, L^2 sum, orientation sums: opposite orientations, same colour
+    node = np.array([[0, 0, 0, 0, 0, 0, 0],
+                     [5000, 0, 0, 0, 0, 5000, 0],
+                     [5000, 0, 0, 0, 0, -5000, 0],
+                     [5, 0, 0, 0, 0, -5, 0]], float)
+    cost = g._appearance_cost(node, np.array([1, 1]), np.array([2, 3]))
+    assert cost[0] > 0.95 * 2 * cfg.orient_weight
+    assert cost[1] < 0.1 * 2 * cfg.orient_weight

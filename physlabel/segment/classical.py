@@ -48,6 +48,9 @@ class ClassicalConfig:
     # vector weighted by coherence, 0..2): same-finish parts have their own grain direction
     orient_weight: float = 12.0
     orient_window: int = 5  # box filter (pixels) of the structure tensor
+    # a small region's mean orientation is noise (a few pixels always look coherent): the
+    # orientation term is scaled by a / (a + orient_area), a = the smaller region's pixels
+    orient_area: float = 60.0
     work_side: int = 256  # views are segmented at most this many pixels a side
     # without depth (colour and texture only) the stronger colour terms of the earlier,
     # colour-only segmenter do better (synth corpus: 0.58 vs 0.53 mean best-match IoU)
@@ -201,10 +204,7 @@ class _Graph:
         mean = node[:, 1:4] / area[:, None]
         std = np.sqrt(np.maximum(node[:, 4] / area - mean[:, 0] ** 2, 0.0))
         boundary = (stat @ self.w) / np.maximum(stat[:, 0], 1.0)
-        orient = node[:, 5:7] / area[:, None]
-        return (boundary + cfg.colour_weight * np.linalg.norm(mean[u] - mean[v], axis=1)
-                + cfg.texture_weight * np.abs(std[u] - std[v])
-                + cfg.orient_weight * np.linalg.norm(orient[u] - orient[v], axis=1))
+        return boundary + self._appearance_cost(node, u, v)
 
     def merge_all(self, threshold: float) -> np.ndarray:
         """Rounds of merging every pair of regions that are each other's cheapest neighbour
@@ -230,6 +230,20 @@ class _Graph:
             self.rep = lut[self.rep]
         self._final = self.regions()
         return self.rep
+
+    def _appearance_cost(self, node, u, v):
+        """The region terms of the merge cost (colour, texture, orientation) without the
+        boundary terms."""
+        cfg = self.cfg
+        area = np.maximum(node[:, 0], 1.0)
+        mean = node[:, 1:4] / area[:, None]
+        std = np.sqrt(np.maximum(node[:, 4] / area - mean[:, 0] ** 2, 0.0))
+        orient = node[:, 5:7] / area[:, None]
+        small = np.minimum(area[u], area[v])
+        trust = small / (small + cfg.orient_area) if cfg.orient_area > 0 else 1.0
+        return (cfg.colour_weight * np.linalg.norm(mean[u] - mean[v], axis=1)
+                + cfg.texture_weight * np.abs(std[u] - std[v])
+                + cfg.orient_weight * trust * np.linalg.norm(orient[u] - orient[v], axis=1))
 
     def group_repeated(self, sp: np.ndarray) -> np.ndarray:
         """Group regions that do not touch but look alike (mean colour, texture) and have
