@@ -228,3 +228,25 @@ def test_missing_local_model_stops_with_one_line(cli_run, tmp_path):
     result = cli_run("query", ws.root, "--backend", "local", "--model", tmp_path / "no-such-model", "-q", ok=False)
     assert result.exit_code == 2 and "does not exist" in result.output and "Traceback" not in result.output
     assert not ws.failures("query")  # misuse is not a per-object failure
+
+
+def _fill_cache(args):
+    from physlabel.vlm.cache import CallCache
+
+    path, worker = args
+    cache = CallCache(path)  # each process opens (and may switch to WAL) at the same moment
+    for i in range(150):
+        cache.put(f"{worker}-{i}", {"text": str(i)})
+        assert cache.get(f"{worker}-{i}") == {"text": str(i)}
+    return worker
+
+
+def test_cache_shared_by_processes(tmp_path):
+    import multiprocessing
+
+    from physlabel.vlm.cache import CallCache
+
+    path = tmp_path / "cache.sqlite"
+    with multiprocessing.get_context("spawn").Pool(4) as pool:
+        assert sorted(pool.map(_fill_cache, [(path, w) for w in range(4)])) == [0, 1, 2, 3]
+    assert len(CallCache(path)) == 600

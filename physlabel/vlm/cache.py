@@ -10,8 +10,25 @@ import hashlib
 import json
 import sqlite3
 import threading
+import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, TypeVar
+
+T = TypeVar("T")
+
+
+def _when_unlocked(fn: Callable[[], T], attempts: int = 40) -> T:
+    """Run an SQLite statement, retrying while another process holds the lock. The busy
+    timeout covers most waits, but some lock upgrades (switching to WAL, a first CREATE
+    while another process writes) report SQLITE_BUSY at once."""
+    for attempt in range(attempts):
+        try:
+            return fn()
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) and "busy" not in str(exc) or attempt == attempts - 1:
+                raise
+            time.sleep(min(0.02 * (attempt + 1), 0.5))
+    raise AssertionError("unreachable")
 
 
 def cache_key(*, images: list[bytes], prompt: str, prompt_version: str, backend: str, model: str,
@@ -30,25 +47,26 @@ class CallCache:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._local = threading.local()
-        with self._conn() as conn:
-            conn.execute("CREATE TABLE IF NOT EXISTS calls (key TEXT PRIMARY KEY, value TEXT NOT NULL, "
-                         "created REAL DEFAULT (julianday('now')))")
+        _when_unlocked(lambda: self._conn().execute(
+            "CREATE TABLE IF NOT EXISTS calls (key TEXT PRIMARY KEY, value TEXT NOT NULL, "
+            "created REAL DEFAULT (julianday('now')))"))
 
     def _conn(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
         if conn is None:
             conn = sqlite3.connect(self.path, timeout=60, isolation_level=None)
-            conn.execute("PRAGMA journal_mode=WAL")  # readers never block the writer
+            _when_unlocked(lambda: conn.execute("PRAGMA journal_mode=WAL"))  # readers never block the writer
             conn.execute("PRAGMA synchronous=NORMAL")
             self._local.conn = conn
         return conn
 
     def get(self, key: str) -> dict[str, Any] | None:
-        row = self._conn().execute("SELECT value FROM calls WHERE key = ?", (key,)).fetchone()
+        row = _when_unlocked(lambda: self._conn().execute("SELECT value FROM calls WHERE key = ?", (key,)).fetchone())
         return json.loads(row[0]) if row else None
 
     def put(self, key: str, value: dict[str, Any]) -> None:
-        self._conn().execute("INSERT OR REPLACE INTO calls (key, value) VALUES (?, ?)", (key, json.dumps(value)))
+        data = json.dumps(value)
+        _when_unlocked(lambda: self._conn().execute("INSERT OR REPLACE INTO calls (key, value) VALUES (?, ?)", (key, data)))
 
     def __len__(self) -> int:
         return self._conn().execute("SELECT COUNT(*) FROM calls").fetchone()[0]
