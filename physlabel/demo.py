@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from physlabel.fsutil import atomic_write_text, read_json
+from physlabel.fsutil import atomic_write_text
 
 log = logging.getLogger(__name__)
 

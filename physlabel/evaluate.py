@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import collections
 import csv
-import math
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +26,7 @@ from physlabel.fsutil import safe_join
 from physlabel.imageio import load_image
 from physlabel.metrics import MetricAccumulator
 from physlabel.physics import hardness_axis
-from physlabel.predict import MAP_NAMES, Predictor, foreground_of
+from physlabel.predict import MAP_NAMES, Predictor
 from physlabel.shards import decode_row, iter_rows, shard_files
 
 

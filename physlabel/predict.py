@@ -9,7 +9,6 @@ nearest material, the best contact region and its grip force).
 """
 from __future__ import annotations
 
-import json
 import logging
 import math
 from dataclasses import dataclass

@@ -14,7 +14,7 @@ from physlabel.errors import ItemError, UserError
 from physlabel.imageio import read_label_png
 from physlabel.labels import majority_gt_material, part_labels, view_part_map
 from physlabel.metrics import MetricAccumulator
-from physlabel.shards import PROPERTIES, decode_row, iter_rows, shard_files
+from physlabel.shards import decode_row, iter_rows, shard_files
 from physlabel.stages.rasterize import PhysicsCache, paint_view
 from physlabel.workspace import Workspace
 

@@ -12,20 +12,17 @@ def workspace_status(ws: Workspace) -> dict[str, Any]:
     stages: dict[str, Any] = {}
     for stage in STAGES:
         failures = ws.failures(stage)
-        if stage == "rasterize":
-            done = shard_objects_done(ws)
-        else:
-            done = {o for o in ids if ws.has_record(stage, o)}
+        done = shard_objects_done(ws) if stage == "rasterize" else {o for o in ids if ws.has_record(stage, o)}
+        failed = [f for f in failures if f not in done]
+        # Item failures inside finished objects: views that ingest or segment could not use
+        # (the later stages' records keep no per-view status, so they are not read).
         view_failures = 0
         if stage == "ingest":
             view_failures = sum(len(ws.object_record(o).get("failed_views", [])) for o in ids)
-        else:
-            for o in done:
-                rec = ws.read_record(stage, o) or {}
-                view_failures += sum(1 for v in (rec.get("views") or {}).values()
-                                     if isinstance(v, dict) and v.get("status") == "failed")
-        total = len(ids) if stage != "ingest" else len(ids) + len([f for f in failures if f not in ids])
-        stages[stage] = {"done": len(done), "failed": len([f for f in failures if f not in done]),
-                         "pending": max(total - len(done) - len([f for f in failures if f not in done]), 0),
+        elif stage == "segment":
+            view_failures = sum(1 for o in done for v in (ws.read_record(stage, o) or {}).get("views", {}).values()
+                                if v.get("status") == "failed")
+        total = len(ids) + (len([f for f in failures if f not in ids]) if stage == "ingest" else 0)
+        stages[stage] = {"done": len(done), "failed": len(failed), "pending": max(total - len(done) - len(failed), 0),
                          "failures": failures, "view_failures": view_failures}
     return {"objects": len(ids), "stages": stages}

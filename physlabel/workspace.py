@@ -14,7 +14,6 @@ Layout details: docs/workspace.md.
 from __future__ import annotations
 
 import hashlib
-import json
 import re
 from dataclasses import dataclass
 from functools import cached_property
@@ -159,6 +158,3 @@ class Workspace:
             if record is not None:
                 yield object_id, record
 
-
-def dumps_compact(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"))

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from physlabel import __version__
-from physlabel.errors import ItemError, UserError, storage_error
+from physlabel.errors import UserError, storage_error
 from physlabel.ingest.abo import AboLayout
 from physlabel.ingest.abo500 import Abo500Layout
 from physlabel.ingest.common import ingest_object

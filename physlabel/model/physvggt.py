@@ -122,7 +122,7 @@ class TimmDinoBackbone(nn.Module):
         super().__init__()
         try:
             import timm
-        except ImportError as exc:  # optional extra: pip install 'physlabel[timm]'
+        except ImportError:  # optional extra: pip install 'physlabel[timm]'
             raise UserError("the dinov2 backbone needs timm: pip install 'physlabel[timm]'") from None
         # pretrained=False: never download; weights are loaded from --weights afterwards.
         self.vit = timm.create_model(config.timm_name, pretrained=False, num_classes=0,

@@ -199,10 +199,6 @@ class _Graph:
         return node, u, v, self._cost(node, u, v, stat)
 
     def _cost(self, node, u, v, stat):
-        cfg = self.cfg
-        area = np.maximum(node[:, 0], 1.0)
-        mean = node[:, 1:4] / area[:, None]
-        std = np.sqrt(np.maximum(node[:, 4] / area - mean[:, 0] ** 2, 0.0))
         boundary = (stat @ self.w) / np.maximum(stat[:, 0], 1.0)
         return boundary + self._appearance_cost(node, u, v)
 

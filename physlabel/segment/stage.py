@@ -10,7 +10,7 @@ from physlabel.errors import ItemError, UserError
 from physlabel.fsutil import atomic_write_bytes
 from physlabel.imageio import load_depth, load_mask, read_rgb, write_label_png
 from physlabel.segment.classical import ClassicalConfig, segment_classical
-from physlabel.segment.foreground import estimate_foreground, fill_holes
+from physlabel.segment.foreground import estimate_foreground
 from physlabel.segment.postprocess import PostConfig, clean_part_map
 from physlabel.segment.sam2 import Sam2Config
 from physlabel.workspace import Workspace

@@ -5,7 +5,7 @@ import time
 import threading
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Callable
 
 from physlabel.vlm.base import Completion, VLMBackend, VLMError, VLMRequest
 from physlabel.vlm.cache import CallCache, cache_key

@@ -168,7 +168,6 @@ class LocalBackend:
         answer text so far). Tokenised in context: `prefix + candidate + suffix` as one string,
         scored from the first token where any candidate differs from the bare prefix, so every
         score is the log-probability of the same span of text given the same tokens."""
-        torch = self._torch
         if not candidates:
             raise ValueError("no candidates to score")
         prompt = enc["input_ids"][0].tolist()
