@@ -19,7 +19,7 @@ from physlabel.cli.common import force_option, print_report, quiet_option, worke
 @click.option("--iou-thresh", type=click.FloatRange(0, 1), default=0.88, show_default=True, help="sam2: predicted-IoU threshold.")
 @click.option("--stability-thresh", type=click.FloatRange(0, 1), default=0.95, show_default=True, help="sam2: stability-score threshold.")
 @click.option("--device", default="auto", show_default=True, help="sam2: torch device (auto = cuda when present).")
-@click.option("--superpixels", type=click.IntRange(4), default=400, show_default=True, help="classical: watershed seeds per view.")
+@click.option("--superpixels", type=click.IntRange(4), default=800, show_default=True, help="classical: watershed seeds per view.")
 @click.option("--merge-threshold", type=click.FloatRange(0), default=None,
               help="classical: merge cost (about a Lab distance) where merging stops; higher = fewer parts "
                    "[18 with depth, 9 without].")

@@ -34,7 +34,7 @@ from physlabel.segment.postprocess import fill_nearest
 
 @dataclass(frozen=True)
 class ClassicalConfig:
-    superpixels: int = 400
+    superpixels: int = 800
     threshold: float = 18.0  # merge cost (about a Lab chroma distance) at which merging stops, with depth
     edge_weight: float = 0.2
     colour_weight: float = 1.0
@@ -82,6 +82,23 @@ def _weighted_lab(rgb: np.ndarray, lw: float) -> np.ndarray:
     return lab
 
 
+CHROMA_REFERENCE = 66.0  # L* + 16 at L* = 50
+
+
+def region_colour(node: np.ndarray, lightness_weight: float) -> np.ndarray:
+    """Per region (n, 3): mean weighted L and the shading-normalised mean chroma.
+
+    Under a change of illumination a surface's XYZ is scaled; in CIE Lab's cube-root range
+    a* and b* then scale exactly like L* + 16, so a* / (L* + 16) and b* / (L* + 16) stay
+    put. The chroma is expressed at L* = 50 (x 66 / (L* + 16)), where it equals plain Lab,
+    so a lit face and a shadowed face of one finish come out close, not only in hue."""
+    area = np.maximum(node[:, 0], 1.0)
+    mean = node[:, 1:4] / area[:, None]
+    L = mean[:, 0] / max(lightness_weight, 1e-6)
+    scale = CHROMA_REFERENCE / np.maximum(L + 16.0, 1.0)
+    return np.concatenate([mean[:, :1], mean[:, 1:3] * scale[:, None]], 1)
+
+
 def texture_orientation(rgb: np.ndarray, window: int) -> np.ndarray:
     """Per pixel (h, w, 2): the dominant orientation of the local texture as a double-angle
     vector (cos 2t, sin 2t) scaled by its coherence (0 = isotropic .. 1 = one direction),
@@ -96,6 +113,22 @@ def texture_orientation(rgb: np.ndarray, window: int) -> np.ndarray:
     jxy = cv2.boxFilter(gx * gy, -1, k)
     tr = jxx + jyy + 1e-3
     return np.dstack([(jxx - jyy) / tr, 2 * jxy / tr])
+
+
+def edge_strength(lab: np.ndarray, fg: np.ndarray) -> np.ndarray:
+    """Colour gradient magnitude (Sobel, /4 ~ Lab units per pixel) of the foreground alone:
+    background pixels first take the colour of the nearest foreground pixel, so the
+    silhouette, which is no part boundary, adds no edge cost to the 1-2 pixel wide
+    superpixels along it (thin legs and rims were kept apart by it)."""
+    if fg.any() and not fg.all():
+        _, idx = cv2.distanceTransformWithLabels(fg.astype(np.uint8) ^ 1, cv2.DIST_L2, 3,
+                                                 labelType=cv2.DIST_LABEL_PIXEL)
+        lut = np.zeros((int(idx.max()) + 1, lab.shape[2]), np.float32)
+        lut[idx[fg]] = lab[fg]
+        lab = np.where(fg[..., None], lab, lut[idx])
+    gx = cv2.Sobel(lab, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(lab, cv2.CV_32F, 0, 1, ksize=3)
+    return np.sqrt((gx ** 2 + gy ** 2).sum(-1)) / 4.0
 
 
 def superpixels(rgb_smooth: np.ndarray, fg: np.ndarray, n: int) -> np.ndarray:
@@ -234,10 +267,11 @@ class _Graph:
         area = np.maximum(node[:, 0], 1.0)
         mean = node[:, 1:4] / area[:, None]
         std = np.sqrt(np.maximum(node[:, 4] / area - mean[:, 0] ** 2, 0.0))
+        colour = region_colour(node, cfg.lightness_weight)
         orient = node[:, 5:7] / area[:, None]
         small = np.minimum(area[u], area[v])
         trust = small / (small + cfg.orient_area) if cfg.orient_area > 0 else 1.0
-        return (cfg.colour_weight * np.linalg.norm(mean[u] - mean[v], axis=1)
+        return (cfg.colour_weight * np.linalg.norm(colour[u] - colour[v], axis=1)
                 + cfg.texture_weight * np.abs(std[u] - std[v])
                 + cfg.orient_weight * trust * np.linalg.norm(orient[u] - orient[v], axis=1))
 
@@ -347,9 +381,7 @@ def segment_classical(rgb: np.ndarray, fg: np.ndarray, depth: np.ndarray | None 
         cfg = cfg.colour_only()
     smooth = cv2.bilateralFilter(np.ascontiguousarray(rgb_s), 5, 25, 5)
     lab = _weighted_lab(smooth, cfg.lightness_weight)
-    gx = cv2.Sobel(lab, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(lab, cv2.CV_32F, 0, 1, ksize=3)
-    edge = np.sqrt((gx ** 2 + gy ** 2).sum(-1)) / 4.0
+    edge = edge_strength(lab, fg_s)
     sp = superpixels(smooth, fg_s, cfg.superpixels)
     if cues is not None:
         sp = cut_superpixels(sp, fg_s, cues.cut)
