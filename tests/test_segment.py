@@ -346,3 +346,45 @@ def test_orientation_term_trusts_small_regions_less():
     cost = g._appearance_cost(node, np.array([1, 1]), np.array([2, 3]))
     assert cost[0] > 0.95 * 2 * cfg.orient_weight
     assert cost[1] < 0.1 * 2 * cfg.orient_weight
+
+
+def _shadowed_scene(base, dark, other):
+    """A 128 px flat view: part 1 of colour `base`, its right strip in shadow (base x `dark`),
+    and part 2 beside it, a different hue of similar lightness."""
+    rng = np.random.default_rng(0)
+    rgb = np.full((128, 128, 3), 245, np.uint8)
+    gt = np.zeros((128, 128), np.int32)
+    rgb[16:112, 8:64] = base
+    rgb[16:112, 64:88] = (np.array(base) * dark).astype(np.uint8)
+    gt[16:112, 8:88] = 1
+    rgb[16:112, 88:120] = other
+    gt[16:112, 88:120] = 2
+    rgb = np.clip(rgb.astype(np.int16) + rng.integers(-3, 4, rgb.shape), 0, 255).astype(np.uint8)
+    depth = np.where(gt > 0, 1.0, 0.0).astype(np.float32)  # one plane: no geometric cue at all
+    return rgb, gt > 0, depth, gt
+
+
+def test_classical_colour_is_shading_normalised():
+    """A shadow halving a part's brightness does not split it (plain Lab chroma did: IoU 0.71),
+    and a neighbour of another hue stays apart."""
+    from physlabel.segment.classical import segment_classical
+
+    for base, other in (((200, 60, 60), (200, 110, 60)), ((60, 140, 60), (60, 120, 120))):
+        rgb, fg, depth, gt = _shadowed_scene(base, 0.5, other)
+        raw, scores = segment_classical(rgb, fg, depth)
+        parts, _ = clean_part_map(raw, fg, PostConfig().for_backend("classical"), scores)
+        assert min(_best_ious(gt, parts)) > 0.95, (base, other)
+
+
+def test_edge_strength_ignores_the_silhouette():
+    from physlabel.segment.classical import edge_strength
+
+    lab = np.zeros((64, 64, 3), np.float32)
+    lab[...] = (90.0, 0.0, 0.0)  # light backdrop
+    fg = np.zeros((64, 64), bool)
+    fg[16:48, 16:48] = True
+    lab[fg] = (30.0, 40.0, -20.0)
+    lab[fg, 0] += np.where(np.arange(64)[None, :] < 32, 0.0, 20.0).repeat(64, 0)[fg]  # one inner step
+    edge = edge_strength(lab, fg)
+    assert float(edge[17:47, 16].max()) < 1e-3 and float(edge[17:47, 47].max()) < 1e-3  # along the silhouette
+    assert float(edge[30, 31:33].min()) > 2.0  # the real step inside the part is kept
