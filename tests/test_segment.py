@@ -388,3 +388,24 @@ def test_edge_strength_ignores_the_silhouette():
     edge = edge_strength(lab, fg)
     assert float(edge[17:47, 16].max()) < 1e-3 and float(edge[17:47, 47].max()) < 1e-3  # along the silhouette
     assert float(edge[30, 31:33].min()) > 2.0  # the real step inside the part is kept
+
+
+def test_small_regions_join_the_neighbour_they_look_like():
+    """A fragment left after merging joins its cheapest neighbour (same colour), not the one
+    it shares the longest boundary with (postprocess's rule)."""
+    from physlabel.segment.classical import ClassicalConfig, _Graph
+
+    labels = np.zeros((20, 20), np.int32)
+    labels[:, :10] = 1  # red, large
+    labels[:, 12:] = 2  # blue
+    labels[8:14, 10:12] = 3  # a 12 px blue fragment: 10 px of boundary with red, 6 with blue
+    labels[:8, 10:12] = 1
+    labels[14:, 10:12] = 1
+    lab = np.zeros((20, 20, 3), np.float32)
+    lab[labels == 1] = (10.0, 60.0, 40.0)
+    lab[(labels == 2) | (labels == 3)] = (10.0, 10.0, -50.0)
+    graph = _Graph(labels, lab, np.zeros((20, 20), np.float32), None, ClassicalConfig())
+    rep = graph.merge_all(threshold=-1.0)  # nothing merges on cost
+    assert len({rep[1], rep[2], rep[3]}) == 3
+    rep = graph.absorb_small(min_pixels=20)
+    assert rep[3] == rep[2] != rep[1]

@@ -51,6 +51,9 @@ class ClassicalConfig:
     # a small region's mean orientation is noise (a few pixels always look coherent): the
     # orientation term is scaled by a / (a + orient_area), a = the smaller region's pixels
     orient_area: float = 60.0
+    # regions below this fraction of the foreground (and 4 px) after merging join their
+    # cheapest neighbour: a fragment belongs to what it looks like; 0 disables
+    absorb_area: float = 0.001
     work_side: int = 256  # views are segmented at most this many pixels a side
     # without depth (colour and texture only) the stronger colour terms of the earlier,
     # colour-only segmenter do better (synth corpus: 0.58 vs 0.53 mean best-match IoU)
@@ -260,6 +263,41 @@ class _Graph:
         self._final = self.regions()
         return self.rep
 
+    def absorb_small(self, min_pixels: float) -> np.ndarray:
+        """Merge every region smaller than min_pixels into its cheapest neighbour (rounds
+        until none is left): fragments join the region they look most like, not the one
+        they share the longest boundary with."""
+        for _ in range(50):
+            node, u, v, cost = self._final
+            area = node[:, 0]
+            small = (area > 0) & (area < min_pixels)
+            if not small.any() or not len(cost):
+                break
+            ends = np.concatenate([u, v])
+            other = np.concatenate([v, u])
+            costs = np.concatenate([cost, cost])
+            order = np.lexsort((costs, ends))
+            first = np.ones(len(order), bool)
+            first[1:] = ends[order][1:] != ends[order][:-1]
+            src, dst = ends[order][first], other[order][first]
+            pick = small[src]
+            if not pick.any():
+                break
+            lut = np.arange(self.n)
+            src, dst = src[pick], dst[pick]
+            lut[src] = dst
+            # two small regions choosing each other: the larger id joins the smaller
+            two = (lut[lut] == np.arange(self.n)) & (lut != np.arange(self.n))
+            lut[two & (lut > np.arange(self.n))] = np.flatnonzero(two & (lut > np.arange(self.n)))
+            for _ in range(64):  # follow chains (a small region joining one that joins another)
+                nxt = lut[lut]
+                if (nxt == lut).all():
+                    break
+                lut = nxt
+            self.rep = lut[self.rep]
+            self._final = self.regions()
+        return self.rep
+
     def _appearance_cost(self, node, u, v):
         """The region terms of the merge cost (colour, texture, orientation) without the
         boundary terms."""
@@ -388,6 +426,8 @@ def segment_classical(rgb: np.ndarray, fg: np.ndarray, depth: np.ndarray | None 
     orient = texture_orientation(rgb_s, cfg.orient_window) if cfg.orient_weight else None
     graph = _Graph(sp, lab, edge, cues, cfg, orient)
     root = graph.merge_all(cfg.threshold)
+    if cfg.absorb_area > 0:
+        root = graph.absorb_small(max(cfg.absorb_area * float(fg_s.sum()), 4.0))
     scores = graph.scores(root)
     root = graph.group_repeated(sp)
     labels = root[sp].astype(np.int32)
