@@ -409,3 +409,30 @@ def test_small_regions_join_the_neighbour_they_look_like():
     assert len({rep[1], rep[2], rep[3]}) == 3
     rep = graph.absorb_small(min_pixels=20)
     assert rep[3] == rep[2] != rep[1]
+
+
+def test_classical_groups_slender_pieces_that_are_large():
+    """A stool: four legs of one finish, each ~15 % of the object (above the 5 % cap that
+    keeps shelf boards apart), are one part because they are slender; the seat stays apart."""
+    from physlabel.segment.classical import ClassicalConfig, segment_classical
+
+    rng = np.random.default_rng(0)
+    rgb = np.full((128, 128, 3), 245, np.uint8)
+    gt = np.zeros((128, 128), np.int32)
+    rgb[8:18, 4:124] = (150, 90, 50)
+    gt[8:18, 4:124] = 1
+    for k, x in enumerate((10, 42, 80, 112)):
+        rgb[18:118, x:x + 5] = (90, 90, 95)
+        gt[18:118, x:x + 5] = 2 + k
+    rgb = np.clip(rgb.astype(np.int16) + rng.integers(-3, 4, rgb.shape), 0, 255).astype(np.uint8)
+    fg = gt > 0
+    assert all(0.1 < (gt == g).sum() / fg.sum() < 0.3 for g in (2, 3, 4, 5))
+    post = PostConfig().for_backend("classical")
+    raw, scores = segment_classical(rgb, fg, None)
+    parts, _ = clean_part_map(raw, fg, post, scores)
+    legs = {np.bincount(parts[gt == g]).argmax() for g in (2, 3, 4, 5)}
+    assert len(legs) == 1 and legs != {np.bincount(parts[gt == 1]).argmax()}
+    # with the slender allowance off they stay four parts
+    raw, scores = segment_classical(rgb, fg, None, ClassicalConfig(group_slender_max_area=0.05))
+    parts, _ = clean_part_map(raw, fg, post, scores)
+    assert len({np.bincount(parts[gt == g]).argmax() for g in (2, 3, 4, 5)}) == 4

@@ -70,6 +70,10 @@ class ClassicalConfig:
     group_area_ratio: float = 2.5  # max ratio of the pieces' areas
     group_shape_ratio: float = 2.0  # max ratio of elongation and of width
     group_max_area: float = 0.05  # pieces larger than this fraction of the foreground stay alone
+    # ... except slender ones (legs, posts, rods: elongation above this), which may be up to
+    # group_slender_max_area each (a stool's four legs are 11-19 % of it each)
+    group_slender_elongation: float = 8.0
+    group_slender_max_area: float = 0.3
     group_min_pixels: int = 0  # smaller pieces (fragments) are not grouped
     group_angle_deg: float = 30.0  # elongated pieces (elongation > 2) must be this parallel
 
@@ -342,7 +346,8 @@ class _Graph:
         mean = node[:, 1:4] / area[:, None]
         std = np.sqrt(np.maximum(node[:, 4] / area - mean[:, 0] ** 2, 0.0))
         total = float(area[roots].sum())
-        r = roots[(area[roots] <= cfg.group_max_area * total) & (area[roots] >= cfg.group_min_pixels)]
+        cap = np.where(elong[roots] > cfg.group_slender_elongation, cfg.group_slender_max_area, cfg.group_max_area)
+        r = roots[(area[roots] <= cap * total) & (area[roots] >= cfg.group_min_pixels)]
         if len(r) < 2:
             return self.rep
         i, j = np.triu_indices(len(r), 1)
