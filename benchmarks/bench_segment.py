@@ -1,10 +1,14 @@
-"""Seconds per view of the classical segmenter (foreground + backend + post-processing).
+"""Seconds per view of the classical segmenter (foreground + backend + post-processing),
+and with --quality its mean best-match IoU on default synthetic corpora.
 
     .venv/bin/python benchmarks/bench_segment.py [--size 512] [--views 8] [CORPUS]
+    .venv/bin/python benchmarks/bench_segment.py --quality [--seeds 0 7 3] [--workers 2]
 
 Without CORPUS it renders `physlabel synth` views of the given size into a temp folder.
-Runs on one core (cv2.setNumThreads(1), torch not imported); depth and K from the corpus
-(depth/<view>.npy, cameras.json) when present. Pin it too: `taskset -c 0 ...`.
+Speed runs on one core (cv2.setNumThreads(1), torch not imported); depth and K from the
+corpus (depth/<view>.npy, cameras.json) when present. Pin it too: `taskset -c 0 ...`.
+Quality runs the CLI per seed: `physlabel synth` (24 objects x 8 views x 256 px), `ingest`,
+`segment` (classical defaults) and `score`; seed 0 is the default corpus.
 """
 from __future__ import annotations
 
@@ -31,7 +35,11 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--views", type=int, default=8)
     ap.add_argument("--json-out", default=None, help="also write the figures as JSON (benchmarks/run_all.py)")
+    ap.add_argument("--quality", action="store_true", help="also score segmentation on synthetic corpora")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0], help="--quality: corpus seeds (0 = default corpus)")
+    ap.add_argument("--workers", type=int, default=2, help="--quality: segment --workers")
     a = ap.parse_args()
+    quality = {str(seed): segmentation_quality(seed, a.workers) for seed in a.seeds} if a.quality else None
     cv2.setNumThreads(1)
     corpus = a.corpus
     if corpus is None:
@@ -55,8 +63,27 @@ def main() -> None:
         times.append(time.perf_counter() - t0)
     print(f"classical: {np.mean(times):.3f} s/view (median {np.median(times):.3f}, max {np.max(times):.3f}) "
           f"over {len(times)} views of {a.size}x{a.size}, 1 thread")
+    out = {"s_per_view": float(np.mean(times)), "views": len(times), "size": a.size}
+    if quality:
+        for seed, q in quality.items():
+            print(f"seed {seed}: mean best-match IoU {q['mean_best_iou']:.4f}, found at 0.5 {q['found_at_iou_0.5']:.3f}, "
+                  f"over-segmented gt parts {q['over_segmented_gt_parts']}, under-segmented parts "
+                  f"{q['under_segmented_pred_parts']} ({q['gt_parts']} gt parts, {q['views']} views)")
+        out["quality"] = quality
     if a.json_out:
-        Path(a.json_out).write_text(json.dumps({"s_per_view": float(np.mean(times)), "views": len(times), "size": a.size}))
+        Path(a.json_out).write_text(json.dumps(out))
+
+
+def segmentation_quality(seed: int, workers: int) -> dict:
+    """`score`'s segmentation section for the default synth corpus of this seed."""
+    cli = [sys.executable, "-m", "physlabel.cli.main"]
+    with tempfile.TemporaryDirectory(prefix="bench_segment_q_") as tmp:
+        src, ws = str(Path(tmp) / "synth"), str(Path(tmp) / "ws")
+        for args in (["synth", src, "--seed", str(seed)], ["ingest", src, ws, "-q"],
+                     ["segment", ws, "-q", "--workers", str(workers)]):
+            subprocess.run(cli + args, check=True, stdout=subprocess.DEVNULL)
+        report = subprocess.run(cli + ["score", ws, "--json"], check=True, capture_output=True, text=True).stdout
+    return json.loads(report)["segmentation"]
 
 
 if __name__ == "__main__":

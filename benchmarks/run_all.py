@@ -21,7 +21,8 @@ HERE = Path(__file__).resolve().parent
 # name -> (script, full args, quick args)
 BENCHMARKS = {
     "synth": ("bench_synth.py", ["--objects", "24", "96"], ["--objects", "6", "24"]),
-    "segment": ("bench_segment.py", ["--size", "512", "--views", "16"], ["--size", "512", "--views", "4"]),
+    "segment": ("bench_segment.py", ["--size", "512", "--views", "16", "--quality", "--seeds", "0", "7", "3"],
+                ["--size", "512", "--views", "4"]),
     "query": ("bench_query.py", ["--objects", "48"], ["--objects", "12"]),
     "rasterize": ("bench_rasterize.py", ["--views", "200", "800"], ["--views", "100", "400"]),
     "train": ("bench_train.py", ["--crop", "112", "--depth", "8", "--epochs", "3"], ["--crop", "56", "--epochs", "2"]),
@@ -41,7 +42,12 @@ def rows(name: str, f) -> list[tuple[str, str, str, str]]:
                 (f"peak RSS ratio {last['objects']}/{first['objects']} objects",
                  f"{last['peak_rss_mb'] / first['peak_rss_mb']:.2f}", "~1 (flat)", check(last["peak_rss_mb"] / first["peak_rss_mb"] < 1.3))]
     if name == "segment":
-        return [("classical s per 512x512 view (1 core)", f"{f['s_per_view']:.3f}", "<= 0.2", check(f["s_per_view"] <= 0.2))]
+        out = [("classical s per 512x512 view (1 core)", f"{f['s_per_view']:.3f}", "<= 0.2", check(f["s_per_view"] <= 0.2))]
+        for seed, q in (f.get("quality") or {}).items():
+            target = ">= 0.75" if seed == "0" else "reported"
+            out.append((f"classical mean best-match IoU, synth seed {seed}" + (" (default corpus)" if seed == "0" else ""),
+                        f"{q['mean_best_iou']:.4f}", target, check(q["mean_best_iou"] >= 0.75) if seed == "0" else ""))
+        return out
     if name == "query":
         return [("HTTP efficiency vs ideal (100 ms server, 16 in flight)", f"{f['efficiency']:.3f}", ">= 0.90", check(f["efficiency"] >= 0.9)),
                 ("overhead ms per part", f"{f['overhead_ms_per_part']:.2f}", "<= 5", check(f["overhead_ms_per_part"] <= 5))]
