@@ -12,13 +12,17 @@
    colour edge strength along their shared boundary with the distance of their mean
    colours and texture (standard deviation of L; lightness counts less than chroma, so
    shading on one part does not split it), plus the mean depth-discontinuity, concave
-   crease and convex crease strengths along the boundary. Concave creases (where two
+   crease and convex crease strengths along the boundary. Chroma is compared after
+   dividing by L* + 16 (what a change of illumination scales it by), so a lit and a
+   shadowed face of one finish look alike. Concave creases (where two
    parts meet: the normals across the boundary point towards each other) and depth jumps
    cost much more than convex ones (the faces of one box-shaped part). The distance of
    the regions' mean texture orientation (structure tensor) adds a cost too: each part's
    texture has its own frame, so same-finish parts usually differ in grain direction.
 5. Greedy merging of the cheapest pair until the cheapest costs more than the threshold;
-   boundary sums are additive, so merged regions keep exact statistics.
+   boundary sums are additive, so merged regions keep exact statistics. Fragments still
+   below a minimum area join their cheapest neighbour; then regions that do not touch but
+   look alike and have alike shapes (four legs) are grouped into one part.
 The raw labels then go through the shared post-processing (postprocess.py).
 """
 from __future__ import annotations
