@@ -436,3 +436,18 @@ def test_classical_groups_slender_pieces_that_are_large():
     raw, scores = segment_classical(rgb, fg, None, ClassicalConfig(group_slender_max_area=0.05))
     parts, _ = clean_part_map(raw, fg, post, scores)
     assert len({np.bincount(parts[gt == g]).argmax() for g in (2, 3, 4, 5)}) == 4
+
+
+def test_two_small_regions_choosing_each_other_merge():
+    from physlabel.segment.classical import ClassicalConfig, _Graph
+
+    labels = np.ones((20, 20), np.int32)  # red, large
+    labels[5:9, 5:8] = 2  # two 12 px green fragments side by side
+    labels[5:9, 8:11] = 3
+    lab = np.zeros((20, 20, 3), np.float32)
+    lab[labels == 1] = (10.0, 60.0, 40.0)
+    lab[labels > 1] = (10.0, -50.0, 30.0)
+    graph = _Graph(labels, lab, np.zeros((20, 20), np.float32), None, ClassicalConfig())
+    graph.merge_all(threshold=-1.0)
+    rep = graph.absorb_small(min_pixels=20)
+    assert rep[2] == rep[3] != rep[1]

@@ -291,12 +291,12 @@ class _Graph:
             pick = small[src]
             if not pick.any():
                 break
-            lut = np.arange(self.n)
-            src, dst = src[pick], dst[pick]
-            lut[src] = dst
-            # two small regions choosing each other: the larger id joins the smaller
-            two = (lut[lut] == np.arange(self.n)) & (lut != np.arange(self.n))
-            lut[two & (lut > np.arange(self.n))] = np.flatnonzero(two & (lut > np.arange(self.n)))
+            ids = np.arange(self.n)
+            lut = ids.copy()
+            lut[src[pick]] = dst[pick]
+            # two small regions choosing each other: the smaller id stays, the other joins it
+            mutual = (lut[lut] == ids) & (lut != ids) & (lut > ids)
+            lut[mutual] = ids[mutual]
             for _ in range(64):  # follow chains (a small region joining one that joins another)
                 nxt = lut[lut]
                 if (nxt == lut).all():
