@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from physlabel.segment.geometry import PairCues, pair_cues
-from physlabel.segment.postprocess import fill_nearest
+from physlabel.segment.postprocess import fill_nearest, nearest_pixel
 
 
 @dataclass(frozen=True)
@@ -132,11 +132,7 @@ def edge_strength(lab: np.ndarray, fg: np.ndarray) -> np.ndarray:
     silhouette, which is no part boundary, adds no edge cost to the 1-2 pixel wide
     superpixels along it (thin legs and rims were kept apart by it)."""
     if fg.any() and not fg.all():
-        _, idx = cv2.distanceTransformWithLabels(fg.astype(np.uint8) ^ 1, cv2.DIST_L2, 3,
-                                                 labelType=cv2.DIST_LABEL_PIXEL)
-        lut = np.zeros((int(idx.max()) + 1, lab.shape[2]), np.float32)
-        lut[idx[fg]] = lab[fg]
-        lab = np.where(fg[..., None], lab, lut[idx])
+        lab = lab.reshape(-1, lab.shape[2])[nearest_pixel(fg)]
     gx = cv2.Sobel(lab, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(lab, cv2.CV_32F, 0, 1, ksize=3)
     return np.sqrt((gx ** 2 + gy ** 2).sum(-1)) / 4.0

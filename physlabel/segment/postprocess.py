@@ -50,17 +50,23 @@ def masks_to_labels(masks: Sequence[np.ndarray], scores: Sequence[float], fg: np
     return labels, out_scores
 
 
+def nearest_pixel(known: np.ndarray) -> np.ndarray:
+    """Per pixel (h, w): the flat index of the nearest `known` pixel (itself where known)."""
+    src = np.where(known, 0, 1).astype(np.uint8)
+    _, idx = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
+    flat = np.flatnonzero(known.ravel())
+    lut = np.zeros(int(idx.max()) + 1, np.int64)
+    lut[idx.ravel()[flat]] = flat
+    return lut[idx]
+
+
 def fill_nearest(labels: np.ndarray, todo: np.ndarray) -> np.ndarray:
     """Give each `todo` pixel the label of the nearest labelled (label > 0, not todo) pixel."""
     known = (labels > 0) & ~todo
     if not todo.any() or not known.any():
         return labels
-    src = np.where(known, 0, 1).astype(np.uint8)
-    _, idx = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
-    lut = np.zeros(int(idx.max()) + 1, np.int32)
-    lut[idx[known]] = labels[known]
     out = labels.copy()
-    out[todo] = lut[idx[todo]]
+    out[todo] = labels.ravel()[nearest_pixel(known)[todo]]
     return out
 
 
