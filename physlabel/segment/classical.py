@@ -189,6 +189,19 @@ def _pairs(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return a, b
 
 
+def _cheapest_edge(u: np.ndarray, v: np.ndarray, cost: np.ndarray, n: int) -> np.ndarray:
+    """Per region id (< n): the index of its cheapest edge (u[i], v[i]), ties to the lower
+    index; -1 for a region without edges."""
+    ends = np.concatenate([u, v])
+    eidx = np.concatenate([np.arange(len(cost))] * 2)
+    order = np.lexsort((eidx, np.concatenate([cost, cost]), ends))
+    first = np.ones(len(order), bool)
+    first[1:] = ends[order][1:] != ends[order][:-1]
+    best = np.full(n, -1)
+    best[ends[order][first]] = eidx[order][first]
+    return best
+
+
 class _Graph:
     """Region adjacency graph of superpixels; merging is vectorised (see merge_all)."""
 
@@ -250,14 +263,7 @@ class _Graph:
             node, u, v, cost = self.regions()
             if not len(cost) or cost.min() > threshold:
                 break
-            ends = np.concatenate([u, v])
-            costs = np.concatenate([cost, cost])
-            eidx = np.concatenate([np.arange(len(cost))] * 2)
-            order = np.lexsort((eidx, costs, ends))
-            first = np.ones(len(order), bool)
-            first[1:] = ends[order][1:] != ends[order][:-1]
-            best = np.full(self.n, -1)
-            best[ends[order][first]] = eidx[order][first]
+            best = _cheapest_edge(u, v, cost, self.n)
             mutual = (best[u] == np.arange(len(cost))) & (best[v] == np.arange(len(cost))) & (cost <= threshold)
             if not mutual.any():
                 break
@@ -277,19 +283,14 @@ class _Graph:
             small = (area > 0) & (area < min_pixels)
             if not small.any() or not len(cost):
                 break
-            ends = np.concatenate([u, v])
-            other = np.concatenate([v, u])
-            costs = np.concatenate([cost, cost])
-            order = np.lexsort((costs, ends))
-            first = np.ones(len(order), bool)
-            first[1:] = ends[order][1:] != ends[order][:-1]
-            src, dst = ends[order][first], other[order][first]
-            pick = small[src]
-            if not pick.any():
+            best = _cheapest_edge(u, v, cost, self.n)
+            src = np.flatnonzero(small & (best >= 0))
+            if not len(src):
                 break
+            e = best[src]
             ids = np.arange(self.n)
             lut = ids.copy()
-            lut[src[pick]] = dst[pick]
+            lut[src] = np.where(u[e] == src, v[e], u[e])
             # two small regions choosing each other: the smaller id stays, the other joins it
             mutual = (lut[lut] == ids) & (lut != ids) & (lut > ids)
             lut[mutual] = ids[mutual]
