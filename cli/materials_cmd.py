@@ -6,7 +6,7 @@ import json
 import click
 
 from physlabel.material_table import load_table
-from physlabel.physics import part_physics
+from physlabel.physics import YOUNGS_MODES, part_physics
 
 
 @click.command("materials")
@@ -14,24 +14,40 @@ from physlabel.physics import part_physics
               help="A user material table (TOML) that replaces or extends the bundled one.")
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 def materials(table_path: str | None, as_json: bool) -> None:
-    """Show the material vocabulary: ranges, sources and the values painted at typical Shore."""
+    """Show the material vocabulary: ranges, sources and the values painted at typical Shore.
+
+    E is shown both ways `rasterize --youngs` derives it: `report` (default: Shore -> E
+    clipped to the material's range, every material) and `table` (the table's e_from per
+    material: its typical E where e_from = "table"); K and G are the report's.
+    """
     table = load_table(table_path)
     rows = []
     for m in table:
-        p = part_physics(m)
+        by_mode = {mode: part_physics(m, youngs=mode) for mode in YOUNGS_MODES}
         rows.append({
             "id": m.id, "name": m.name, "e_from": m.e_from,
             "density": vars(m.density), "youngs_modulus": vars(m.youngs_modulus),
             "poisson": vars(m.poisson), "friction": vars(m.friction), "shore": vars(m.shore),
-            "typical": {k: v for k, v in vars(p).items() if k not in ("material", "material_id")},
+            "typical": _values(by_mode["report"]),
+            "typical_youngs_table": _values(by_mode["table"]),
         })
     if as_json:
-        click.echo(json.dumps({"materials": rows, "sources": table.sources}, indent=2))
+        click.echo(json.dumps({"materials": rows, "sources": table.sources,
+                               "typical": "values at the typical Shore reading, E by `rasterize --youngs report` (default)",
+                               "typical_youngs_table": "the same with `rasterize --youngs table`"}, indent=2))
         return
-    head = f"{'id':>2} {'material':<9} {'rho kg/m3':>9} {'E Pa':>9} {'nu':>5} {'mu_k':>5} {'Shore':>10} {'E from':>6} {'K Pa':>9} {'G Pa':>9}"
+    head = (f"{'id':>2} {'material':<9} {'rho kg/m3':>9} {'nu':>5} {'mu_k':>5} {'Shore':>10} "
+            f"{'E report':>9} {'E table':>9} {'e_from':>6} {'K Pa':>9} {'G Pa':>9}")
     click.echo(head)
     for m, r in zip(table, rows):
-        t = r["typical"]
+        t, legacy = r["typical"], r["typical_youngs_table"]
         shore = f"{m.shore.scale}{m.shore.min:g}-{m.shore.max:g}"
-        click.echo(f"{m.id:>2} {m.name:<9} {t['density']:>9.0f} {t['youngs_modulus']:>9.2e} {t['poisson']:>5.2f} "
-                   f"{t['friction']:>5.2f} {shore:>10} {m.e_from:>6} {t['bulk_modulus']:>9.2e} {t['shear_modulus']:>9.2e}")
+        click.echo(f"{m.id:>2} {m.name:<9} {t['density']:>9.0f} {t['poisson']:>5.2f} {t['friction']:>5.2f} {shore:>10} "
+                   f"{t['youngs_modulus']:>9.2e} {legacy['youngs_modulus']:>9.2e} {m.e_from:>6} "
+                   f"{t['bulk_modulus']:>9.2e} {t['shear_modulus']:>9.2e}")
+    click.echo("E report: Shore -> E clipped to the material's E range (rasterize default); "
+               "E table: `rasterize --youngs table` (typical E where e_from = table).")
+
+
+def _values(p) -> dict:
+    return {k: v for k, v in vars(p).items() if k not in ("material", "material_id")}

@@ -50,7 +50,7 @@ class ShoreRange:
 class Material:
     name: str
     id: int
-    e_from: str  # "shore": E from the Shore reading; "table": E is youngs_modulus.typ
+    e_from: str  # with `rasterize --youngs table` only: "shore" E from the reading; "table" E is youngs_modulus.typ
     density: ValueRange  # kg/m^3
     youngs_modulus: ValueRange  # Pa
     poisson: ValueRange

@@ -18,6 +18,9 @@ NU_MAX = 0.49  # lambda and K diverge as nu -> 0.5
 NU_MIN = -0.99
 _H_MAX = 145.0  # D95: Qi's relation is fitted up to about D95 (~12 GPa)
 _MPA = 1e6
+# How part_physics derives E: "report" (Shore -> E, clipped, every material) or "table"
+# (each material's e_from: the table's typical E where it says "table").
+YOUNGS_MODES = ("report", "table")
 
 
 def hardness_axis(value, scale: str):
@@ -118,26 +121,31 @@ class PartPhysics:
 
 
 def part_physics(material: Material, shore_value: float | None = None,
-                 shore_scale: str | None = None) -> PartPhysics:
+                 shore_scale: str | None = None, *, youngs: str = "report") -> PartPhysics:
     """Table lookup plus the Shore reading; the material's typical reading when none is given.
 
-    E follows the reading for materials with e_from = "shore", clipped to the material's
-    E range; for the others (metals, glass, ...) it is the table's typical E.
+    youngs="report" (default, the PhysVGGT report's derivation): E from the Shore reading,
+    clipped to the material's E range, for every material whatever its e_from says. Shore
+    saturates near D95 (~12 GPa), so metals, glass, ceramic, stone, wood and paper land at
+    the lower end of their range. youngs="table": the material's e_from decides, the
+    table's typical E for e_from = "table" materials.
     """
+    if youngs not in YOUNGS_MODES:
+        raise ValueError(f"youngs must be one of {YOUNGS_MODES}, not {youngs!r}")
     if shore_value is None:
         reading, scale = material.shore.typ, material.shore.scale
     else:
         reading = float(np.clip(shore_value, 0, 100))
         scale = _scale(shore_scale) if shore_scale else material.shore.scale
-    if material.e_from == "shore":
-        youngs = material.youngs_modulus.clip(shore_to_youngs(reading, scale))
+    if youngs == "report" or material.e_from == "shore":
+        youngs_pa = material.youngs_modulus.clip(shore_to_youngs(reading, scale))
     else:
-        youngs = material.youngs_modulus.typ
+        youngs_pa = material.youngs_modulus.typ
     nu = material.poisson.typ
-    consts = elastic_constants(youngs, nu)
+    consts = elastic_constants(youngs_pa, nu)
     return PartPhysics(
         material=material.name, material_id=material.id, friction=material.friction.typ,
-        shore=float(hardness_axis(reading, scale)), shore_scale=scale, youngs_modulus=float(youngs),
+        shore=float(hardness_axis(reading, scale)), shore_scale=scale, youngs_modulus=float(youngs_pa),
         density=material.density.typ, poisson=float(consts["poisson"]),
         lame_lambda=float(consts["lame_lambda"]), shear_modulus=float(consts["shear_modulus"]),
         bulk_modulus=float(consts["bulk_modulus"]),

@@ -106,7 +106,9 @@ def score_maps(ws: Workspace) -> dict[str, Any] | None:
     files = shard_files(ws.root / "shards" / "data")
     if not files:
         return None
-    physics = PhysicsCache(ws.materials)
+    # Paint the truth as the shards were painted (reports before --youngs existed: "table").
+    config = (ws.read_report("rasterize") or {}).get("config") or {}
+    physics = PhysicsCache(ws.materials, config.get("youngs", "table" if config else "report"))
     acc = {name: MetricAccumulator() for name in ("friction", "shore", "youngs_modulus", "density")}
     cache: dict[str, Any] = {}
     gt_pixels = covered = 0

@@ -85,4 +85,15 @@ def test_materials_command_json(cli_run):
     names = [m["name"] for m in out["materials"]]
     assert names[:3] == ["wood", "steel", "aluminum"]
     steel = out["materials"][1]
-    assert steel["typical"]["youngs_modulus"] == steel["youngs_modulus"]["typ"]
+    # both derivations: the report's (default) at the range's lower end, the table's typical E
+    assert steel["typical"]["youngs_modulus"] == steel["youngs_modulus"]["min"]
+    assert steel["typical_youngs_table"]["youngs_modulus"] == steel["youngs_modulus"]["typ"]
+    rubber = out["materials"][4]
+    assert rubber["typical"] == rubber["typical_youngs_table"]
+
+
+def test_materials_command_text_shows_both_moduli(cli_run):
+    lines = cli_run("materials").output.splitlines()
+    assert "E report" in lines[0] and "E table" in lines[0]
+    steel = next(line for line in lines if line.split()[1:2] == ["steel"]).split()
+    assert float(steel[6]) == pytest.approx(1.93e11, rel=0.01) and float(steel[7]) == pytest.approx(2.0e11, rel=0.01)

@@ -66,7 +66,7 @@ def test_poisson_clamped_below_half():
     assert c["poisson"] == 0.49 and math.isfinite(c["bulk_modulus"])
 
 
-def test_part_physics_clips_to_material_range_and_uses_table_for_metals():
+def test_part_physics_clips_to_material_range():
     table = load_table()
     rubber = table["rubber"]
     soft = part_physics(rubber, 1, "A")  # far below rubber's E range
@@ -74,9 +74,42 @@ def test_part_physics_clips_to_material_range_and_uses_table_for_metals():
     mid = part_physics(rubber, 60, "A")
     assert mid.youngs_modulus == pytest.approx(shore_to_youngs(60, "A"))
     steel = part_physics(table["steel"], 40, "D")
-    assert steel.youngs_modulus == table["steel"].youngs_modulus.typ
-    assert steel.shore == 140  # the reading still goes to the hardness map
+    assert steel.shore == 140  # the reading goes to the hardness map
     assert steel.density == table["steel"].density.typ and steel.friction == table["steel"].friction.typ
+
+
+HARD = ["wood", "steel", "aluminum", "glass", "ceramic", "stone", "paper"]
+
+
+@pytest.mark.parametrize("name", HARD)
+def test_report_derivation_is_the_default_for_hard_materials(name):
+    # The report: E from the Shore reading clipped to the material's range, for every
+    # material. Shore saturates near D95 (~12 GPa), so these sit at their range's minimum.
+    m = load_table()[name]
+    assert m.e_from == "table"  # what the table asks for under --youngs table
+    for reading in (m.shore.min, m.shore.typ, m.shore.max):
+        derived = shore_to_youngs(reading, m.shore.scale)
+        assert derived < m.youngs_modulus.min
+        assert part_physics(m, reading, m.shore.scale).youngs_modulus == m.youngs_modulus.min
+    assert part_physics(m).youngs_modulus == part_physics(m, youngs="report").youngs_modulus
+
+
+@pytest.mark.parametrize("name", HARD)
+def test_table_mode_keeps_the_typical_modulus(name):
+    m = load_table()[name]
+    p = part_physics(m, m.shore.min, m.shore.scale, youngs="table")
+    assert p.youngs_modulus == m.youngs_modulus.typ > m.youngs_modulus.min
+    assert p.bulk_modulus == pytest.approx(elastic_constants(m.youngs_modulus.typ, m.poisson.typ)["bulk_modulus"])
+
+
+def test_modes_agree_for_shore_materials():
+    table = load_table()
+    soft = [m for m in table if m.e_from == "shore"]
+    assert sorted(m.name for m in soft) == ["fabric", "foam", "leather", "plastic", "rubber"]
+    for m in soft:
+        assert part_physics(m, youngs="table") == part_physics(m, youngs="report")
+    with pytest.raises(ValueError, match="youngs"):
+        part_physics(soft[0], youngs="typical")
 
 
 def test_part_physics_defaults_to_typical_reading():
