@@ -4,6 +4,7 @@ from __future__ import annotations
 import click
 
 from physlabel.labels import LABEL_SOURCES
+from physlabel.physics import YOUNGS_MODES
 from physlabel.stages.rasterize import RasterizeConfig, rasterize as rasterize_ws
 from physlabel.workspace import Workspace
 
@@ -17,6 +18,10 @@ def rasterize_options(f):
                           "or the source's ground truth (gt).")(f)
     f = click.option("--shard-size", type=click.IntRange(1), default=1000, show_default=True,
                      help="Rows (views) per Parquet file.")(f)
+    f = click.option("--youngs", type=click.Choice(YOUNGS_MODES), default="report", show_default=True,
+                     help="Young's modulus: report = from the Shore reading, clipped to the material's E range, "
+                          "for every material (the PhysVGGT report); table = the material table's e_from per "
+                          "material (typical E for metals, glass, ceramic, stone, wood, paper). docs/physics.md")(f)
     return f
 
 
@@ -25,14 +30,14 @@ def rasterize_options(f):
 @rasterize_options
 @force_option
 @quiet_option
-def rasterize(ws, labels, shard_size, force, quiet):
+def rasterize(ws, labels, shard_size, youngs, force, quiet):
     """Paint physical values into per-view maps and write Parquet shards to WS/shards/.
 
     Per part: material-table lookup (density, Poisson ratio, friction), Shore -> Young's
     modulus clipped to the material's range, Lame and bulk moduli. Parts without an
     accepted label are invalid (NaN), never zero. Only missing or stale shards are written.
     """
-    report = rasterize_ws(Workspace.open(ws), RasterizeConfig(labels=labels, shard_size=shard_size),
+    report = rasterize_ws(Workspace.open(ws), RasterizeConfig(labels=labels, shard_size=shard_size, youngs=youngs),
                           force=force, progress=not quiet)
     print_report(report)
     click.echo(f"shards: {Workspace.open(ws).root / 'shards' / 'data'}")

@@ -25,7 +25,7 @@ from physlabel.errors import ItemError, UserError
 from physlabel.fsutil import atomic_write_json, clean_stale_temps, read_json
 from physlabel.labels import LABEL_SOURCES, PartLabel, part_labels, resolve_source, upstream_stages, view_part_map
 from physlabel.material_table import MaterialTable
-from physlabel.physics import part_physics
+from physlabel.physics import YOUNGS_MODES, part_physics
 from physlabel.shards import PROPERTIES, SPLITS, PaletteEntry, make_row, shard_files, shard_name, write_dataset_card, write_shard
 from physlabel.stages.runner import DONE, FAILED, SKIPPED, StageReport, describe_exception
 from physlabel.workspace import Workspace
@@ -39,10 +39,13 @@ class RasterizeConfig:
     labels: str = "auto"  # auto | refined | raw | gt
     shard_size: int = 1000  # rows (views) per file
     row_group_size: int = 128
+    youngs: str = "report"  # report: Shore -> E clipped, every material; table: the table's e_from (docs/physics.md)
 
     def __post_init__(self):
         if self.labels not in LABEL_SOURCES:
             raise UserError(f"--labels must be one of {', '.join(LABEL_SOURCES)}")
+        if self.youngs not in YOUNGS_MODES:
+            raise UserError(f"--youngs must be one of {', '.join(YOUNGS_MODES)}")
         if self.shard_size < 1 or self.row_group_size < 1:
             raise UserError("--shard-size and --row-group-size must be at least 1")
 
@@ -50,8 +53,8 @@ class RasterizeConfig:
 class PhysicsCache:
     """part_physics per (material, reading, scale): parts repeat across views and objects."""
 
-    def __init__(self, table: MaterialTable):
-        self.table = table
+    def __init__(self, table: MaterialTable, youngs: str = "report"):
+        self.table, self.youngs = table, youngs
         self._cache: dict[tuple, PaletteEntry] = {}
 
     def entry(self, label: PartLabel, part_id: int) -> PaletteEntry:
@@ -59,7 +62,7 @@ class PhysicsCache:
         base = self._cache.get(key)
         if base is None:
             material = self.table[label.material]
-            phys = part_physics(material, label.shore, label.shore_scale)
+            phys = part_physics(material, label.shore, label.shore_scale, youngs=self.youngs)
             base = PaletteEntry(material_id=phys.material_id, material=phys.material, label_source=label.source,
                                 shore_scale=phys.shore_scale, values={k: getattr(phys, k) for k in PROPERTIES})
             self._cache[key] = base
@@ -141,7 +144,8 @@ def plan_shards(ws: Workspace, config: RasterizeConfig) -> tuple[dict[str, Any],
             else:
                 groups.append([obj])
         for i, group in enumerate(groups):
-            fp = hashlib.sha1(json.dumps([__version__, table_hash, config.labels, [g[2] for g in group]]).encode()).hexdigest()
+            fp = hashlib.sha1(json.dumps([__version__, table_hash, config.labels, config.youngs,
+                                          [g[2] for g in group]]).encode()).hexdigest()
             shards.append({"file": shard_name(split, i, len(groups)), "split": split,
                            "objects": [g[0] for g in group], "rows": sum(g[1] for g in group), "fingerprint": fp})
     return {"labels": config.labels, "shard_size": config.shard_size, "shards": shards}, excluded
@@ -168,7 +172,7 @@ def rasterize(ws: Workspace, config: RasterizeConfig = RasterizeConfig(), *, for
         clean_stale_temps(data_dir)  # left by a killed run; never a finished shard
     report.counts["waiting"] += len(excluded)
     atomic_write_json(ws.root / "shards" / "plan.json", plan)
-    physics = PhysicsCache(ws.materials)
+    physics = PhysicsCache(ws.materials, config.youngs)
     counts = {s: {"objects": 0, "rows": 0, "files": 0} for s in SPLITS}
     bar = tqdm(total=sum(s["rows"] for s in plan["shards"]), desc="rasterize", unit="view",
                disable=not progress, dynamic_ncols=True)
