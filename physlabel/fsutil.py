@@ -8,11 +8,12 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import stat
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, BinaryIO, Iterator
 
-from physlabel.errors import ItemError
+from physlabel.errors import ItemError, UserError
 
 
 def _umask() -> int:
@@ -63,6 +64,32 @@ def read_json(path: str | Path) -> Any:
         return json.load(f)
 
 
+def printable(name: str | Path) -> str:
+    """A file name as text that can always be printed and stored: bytes that are not UTF-8
+    (kept by Python as surrogate escapes) become backslash escapes."""
+    return os.fsencode(str(name)).decode("utf-8", "backslashreplace")
+
+
+def is_utf8(name: str) -> bool:
+    """False for a name holding bytes that are not UTF-8 (see `printable`)."""
+    try:
+        os.fsencode(name).decode("utf-8", "strict")
+    except UnicodeDecodeError:
+        return False
+    return True
+
+
+def _resolve(path: Path, shown: Any) -> Path:
+    try:
+        return path.resolve()
+    except (OSError, RuntimeError):  # a loop of links (RuntimeError before Python 3.13)
+        raise ItemError(f"{printable(shown)} is a loop of links") from None
+
+
+def _escapes(root_resolved: Path, resolved: Path) -> bool:
+    return resolved != root_resolved and root_resolved not in resolved.parents
+
+
 def safe_join(root: str | Path, relative: str) -> Path:
     """`root/relative`, refusing anything that resolves outside `root` (.., absolute, symlinks)."""
     root_resolved = Path(root).resolve()
@@ -71,10 +98,70 @@ def safe_join(root: str | Path, relative: str) -> Path:
     candidate = Path(relative)
     if candidate.is_absolute():
         raise ItemError(f"path {relative!r} is absolute; paths must stay inside {root}")
-    resolved = (root_resolved / candidate).resolve()
-    if resolved != root_resolved and root_resolved not in resolved.parents:
+    resolved = _resolve(root_resolved / candidate, relative)
+    if _escapes(root_resolved, resolved):
         raise ItemError(f"path {relative!r} escapes its folder {root}")
     return resolved
+
+
+def inside(root: str | Path, path: str | Path) -> Path:
+    """`path` with every link resolved, refused (ItemError "escapes its folder") unless it
+    lies inside `root`. Names the path as found, relative to `root` when it is below it."""
+    root, path = Path(root), Path(path)
+    try:
+        shown = path.relative_to(root)
+    except ValueError:
+        shown = path
+    resolved = _resolve(path, shown)
+    if _escapes(root.resolve(), resolved):
+        raise ItemError(f"{printable(shown)} escapes its folder (it leads to {printable(resolved)})")
+    return resolved
+
+
+def open_inside(root: str | Path, path: str | Path) -> BinaryIO:
+    """A binary reader of `path`, opened only once its resolved location is checked to lie
+    inside `root`. The resolved path is opened without following a final link, so a link
+    put in its place after the check is refused instead of followed; FIFOs and devices are
+    refused without blocking. Problems are ItemErrors naming the file."""
+    resolved = inside(root, path)
+    name = printable(Path(path).name)
+    flags = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(resolved, flags)
+    except FileNotFoundError:
+        raise ItemError(f"{name} is missing") from None
+    except OSError as exc:
+        if exc.errno == getattr(os, "ELOOP", 40):
+            raise ItemError(f"{name} escapes its folder (it was replaced by a link)") from None
+        raise ItemError(f"{name} cannot be read ({exc.strerror})") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise ItemError(f"{name} is not a regular file")
+    return os.fdopen(fd, "rb")
+
+
+def read_inside(root: str | Path, path: str | Path) -> bytes:
+    """The bytes of `path`, read under open_inside's checks."""
+    with open_inside(root, path) as f:
+        try:
+            return f.read()
+        except OSError as exc:
+            raise ItemError(f"{printable(Path(path).name)} cannot be read ({exc.strerror})") from None
+
+
+def model_folder_kind(folder: str | Path) -> str | None:
+    """What a transformers model folder holds, from its config.json: "model_type
+    (Architecture, ...)", or None when the file does not say. UserError if it is unreadable."""
+    path = Path(folder) / "config.json"
+    try:
+        config = read_json(path)
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{path} is not readable JSON ({str(exc).splitlines()[0][:120]})") from None
+    if not isinstance(config, dict) or not isinstance(config.get("model_type"), str):
+        return None
+    archs = config.get("architectures")
+    names = ", ".join(a for a in archs if isinstance(a, str)) if isinstance(archs, list) else ""
+    return config["model_type"] + (f" ({names})" if names else "")
 
 
 def clean_stale_temps(folder: str | Path) -> int:

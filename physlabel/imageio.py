@@ -34,13 +34,16 @@ def _png_bit_depth(data: bytes) -> int:
     return data[24] if len(data) > 25 and data[:8] == b"\x89PNG\r\n\x1a\n" else 8
 
 
-def load_image(path: str | Path, *, max_pixels: int = MAX_PIXELS) -> LoadedImage:
-    """Decode fully (so truncated files fail here, not in training) and normalise to 8-bit RGB."""
+def load_image(path: str | Path, *, max_pixels: int = MAX_PIXELS, data: bytes | None = None) -> LoadedImage:
+    """Decode fully (so truncated files fail here, not in training) and normalise to 8-bit RGB.
+    `data`: the file's bytes when the caller has read them (ingest reads every source file
+    itself, under its containment checks); `path` then only names the file."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise ItemError(f"missing image {path.name}") from None
+    if data is None:
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            raise ItemError(f"missing image {path.name}") from None
     if not data:
         raise ItemError(f"image {path.name} is empty (0 bytes)")
     Image.MAX_IMAGE_PIXELS = None  # we apply our own, clearer limit below
@@ -93,10 +96,18 @@ def read_rgb(path: str | Path) -> np.ndarray:
     return decode_rgb(Path(path).read_bytes())
 
 
-def load_mask(path: str | Path, size: tuple[int, int] | None = None, threshold: int = 0) -> np.ndarray:
+def _imread(path: Path, data: bytes | None, flags: int) -> np.ndarray | None:
+    """cv2.imread, or the same decode of bytes already read (see load_image's `data`)."""
+    if data is None:
+        return cv2.imread(str(path), flags)
+    return cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
+
+
+def load_mask(path: str | Path, size: tuple[int, int] | None = None, threshold: int = 0, *,
+              data: bytes | None = None) -> np.ndarray:
     """Boolean mask (value > threshold) of a PNG/JPEG mask, checked against the view size."""
     path = Path(path)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img = _imread(path, data, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ItemError(f"mask {path.name} is missing or unreadable")
     if img.ndim == 3:
@@ -106,9 +117,9 @@ def load_mask(path: str | Path, size: tuple[int, int] | None = None, threshold: 
     return img > threshold
 
 
-def read_label_png(path: str | Path) -> np.ndarray:
+def read_label_png(path: str | Path, *, data: bytes | None = None) -> np.ndarray:
     """An integer id map (uint8/uint16 PNG) as int32."""
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img = _imread(Path(path), data, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ItemError(f"id map {Path(path).name} is missing or unreadable")
     if img.ndim == 3:
@@ -125,20 +136,20 @@ def write_label_png(ids: np.ndarray) -> bytes:
 
 
 def load_depth(path: str | Path, size: tuple[int, int] | None = None, *,
-               invalid_above: float | None = None) -> np.ndarray:
+               invalid_above: float | None = None, data: bytes | None = None) -> np.ndarray:
     """Metric depth in metres (float32); 0 where unknown. .npy (m), .png (uint16 mm), .exr (m)."""
     path = Path(path)
     suffix = path.suffix.lower()
     try:
         if suffix == ".npy":
-            depth = np.load(path, allow_pickle=False)
+            depth = np.load(path if data is None else io.BytesIO(data), allow_pickle=False)
         elif suffix == ".png":
-            raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            raw = _imread(path, data, cv2.IMREAD_UNCHANGED)
             if raw is None or raw.dtype != np.uint16:
                 raise ItemError(f"depth {path.name} must be a uint16 PNG in millimetres")
             depth = raw.astype(np.float32) / 1000.0
         elif suffix == ".exr":
-            depth = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
+            depth = _imread(path, data, cv2.IMREAD_ANYDEPTH | cv2.IMREAD_UNCHANGED)
             if depth is None:
                 raise ItemError(f"depth {path.name} is unreadable (EXR)")
             if depth.ndim == 3:
@@ -147,7 +158,7 @@ def load_depth(path: str | Path, size: tuple[int, int] | None = None, *,
             raise ItemError(f"depth {path.name}: unsupported format {suffix}")
     except ItemError:
         raise
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, EOFError) as exc:
         raise ItemError(f"depth {path.name} is unreadable ({exc})") from None
     depth = np.asarray(depth, dtype=np.float32)
     if depth.ndim != 2:

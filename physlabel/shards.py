@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from physlabel.errors import UserError
 from physlabel.fsutil import atomic_path
 from physlabel.imageio import write_label_png
 
@@ -123,7 +124,10 @@ def write_shard(path: str | Path, rows: Iterable[dict[str, Any]], *, row_group_s
         # Media bytes are already compressed (PNG/JPEG): storing them as they are is faster
         # and is the Hugging Face convention; zstd still shrinks the palette lists.
         compression = {name: "none" if hf == {"_type": "Image"} else "zstd" for name, _, hf in SCHEMA_FIELDS}
-        with pq.ParquetWriter(tmp, schema, compression=compression, use_dictionary=False) as writer:
+        # Page checksums: a flipped bit anywhere in the data is found on reading (open_shard),
+        # not decoded into a wrong image or label.
+        with pq.ParquetWriter(tmp, schema, compression=compression, use_dictionary=False,
+                              write_page_checksum=True) as writer:
             batch: list[dict[str, Any]] = []
             for row in rows:
                 batch.append(row)
@@ -146,12 +150,62 @@ def shard_files(data_dir: str | Path, split: str | None = None) -> list[Path]:
     return sorted(Path(data_dir).glob(pattern))
 
 
+_READ_ERRORS = (pa.ArrowException, OSError, ValueError, EOFError)
+
+
+class ShardError(UserError):
+    """A shard that cannot be read. Raised in a DataLoader worker, torch re-raises it in the
+    main process as ShardError(<the worker's traceback>): keep only the original line."""
+
+    def __init__(self, message: str):
+        if "Traceback (most recent call last)" in message:
+            message = message.rstrip().splitlines()[-1].split(": ", 1)[-1]
+        super().__init__(message)
+
+
+def _corrupt_shard(path: str | Path, exc: BaseException) -> ShardError:
+    first = (str(exc).splitlines() or [type(exc).__name__])[0][:160]
+    return ShardError(f"shard {path} is corrupt or not a Parquet file ({first}); rerun "
+                     "`physlabel rasterize WS --force` to write it again, or remove it")
+
+
+class Shard(pq.ParquetFile):
+    """A shard file whose read errors stop the command with one line naming the file."""
+
+    def __init__(self, path: str | Path):
+        self.shard_path = Path(path)
+        super().__init__(path, page_checksum_verification=True)
+
+    def read_row_group(self, *args, **kwargs):
+        try:
+            return super().read_row_group(*args, **kwargs)
+        except _READ_ERRORS as exc:
+            raise _corrupt_shard(self.shard_path, exc) from None
+
+    def iter_batches(self, *args, **kwargs):
+        try:
+            yield from super().iter_batches(*args, **kwargs)
+        except _READ_ERRORS as exc:
+            raise _corrupt_shard(self.shard_path, exc) from None
+
+
+def open_shard(path: str | Path) -> Shard:
+    """A shard opened for reading, its footer and schema checked: an empty, truncated or
+    footer-less file raises ShardError (a UserError) naming it; so do damaged pages when
+    they are read (training and eval read shards through this)."""
+    try:
+        shard = Shard(path)
+        shard.schema_arrow  # decodes the footer's schema
+    except _READ_ERRORS as exc:
+        raise _corrupt_shard(path, exc) from None
+    return shard
+
+
 def iter_rows(paths: Iterable[str | Path], columns: list[str] | None = None,
               batch_size: int = 32) -> Iterator[dict[str, Any]]:
     """Stream rows from shard files (bounded memory: one batch at a time)."""
     for path in paths:
-        pf = pq.ParquetFile(path)
-        for batch in pf.iter_batches(batch_size=batch_size, columns=columns):
+        for batch in open_shard(path).iter_batches(batch_size=batch_size, columns=columns):
             yield from batch.to_pylist()
 
 

@@ -3,14 +3,16 @@ from __future__ import annotations
 
 import csv
 import gzip
+import io
 import json
 import logging
 import re
+import zlib
 from pathlib import Path
 
-from physlabel.errors import ItemError
-from physlabel.fsutil import safe_join
-from physlabel.ingest.common import SourceObject, SourceView, flip_yz_axes
+from physlabel.errors import ItemError, UserError
+from physlabel.fsutil import inside, open_inside, read_inside, safe_join
+from physlabel.ingest.common import SourceObject, SourceView, flip_yz_axes, present, read_json_inside
 
 log = logging.getLogger(__name__)
 
@@ -41,19 +43,30 @@ def weight_to_kg(item_weight) -> float | None:
 
 
 def read_listing_masses(listings_dir: Path) -> dict[str, float]:
-    """item_id -> kg from every listings_*.json.gz (gzip JSON Lines) in the folder."""
+    """item_id -> kg from every listings_*.json.gz (gzip JSON Lines) in the folder. Lines
+    that are not JSON records are skipped and counted (one warning per file); a file that
+    cannot be opened or decompressed stops the ingest (UserError naming it)."""
     masses: dict[str, float] = {}
     for path in sorted(Path(listings_dir).glob("listings_*.json.gz")):
-        with gzip.open(path, "rt", encoding="utf-8") as f:
-            for line_no, line in enumerate(f, 1):
-                try:
-                    rec = json.loads(line)
-                except json.JSONDecodeError:
-                    log.warning("%s:%d is not JSON; skipped", path.name, line_no)
-                    continue
-                kg = weight_to_kg(rec.get("item_weight"))
-                if kg is not None and rec.get("item_id"):
-                    masses.setdefault(rec["item_id"], kg)
+        skipped = 0
+        try:
+            with open_inside(listings_dir, path) as raw, gzip.GzipFile(fileobj=raw) as f:
+                for line in f:
+                    try:
+                        rec = json.loads(line.decode("utf-8"))
+                    except (UnicodeDecodeError, ValueError):
+                        rec = None
+                    if not isinstance(rec, dict):
+                        skipped += 1
+                        continue
+                    kg = weight_to_kg(rec.get("item_weight"))
+                    if kg is not None and isinstance(rec.get("item_id"), str):
+                        masses.setdefault(rec["item_id"], kg)
+        except (ItemError, OSError, EOFError, zlib.error) as exc:
+            raise UserError(f"listings file {path} cannot be read or decompressed ({exc}); "
+                            "download it again, or move it away to ingest without its masses") from None
+        if skipped:
+            log.warning("%s: %d unreadable line%s skipped", path, skipped, "" if skipped == 1 else "s")
     return masses
 
 
@@ -73,6 +86,11 @@ class AboLayout:
     def list_objects(self) -> list[str]:
         return sorted(p.name for p in self.src.iterdir() if (p / "metadata.json").is_file())
 
+    def preload(self) -> None:
+        """Read the files every object shares, so a bad one stops the ingest before any object."""
+        self.masses()
+        self.splits()
+
     def masses(self) -> dict[str, float]:
         if self._masses is None:
             self._masses = read_listing_masses(self.listings) if self.listings.is_dir() else {}
@@ -82,25 +100,28 @@ class AboLayout:
         if self._splits is None:
             self._splits = {}
             path = self.src / "train_test_split.csv"
-            if path.is_file():
-                with open(path, newline="") as f:
-                    for row in csv.reader(f):
-                        if len(row) >= 2 and row[1].strip().upper() in ("TRAIN", "TEST"):
-                            self._splits[row[0].strip()] = row[1].strip().lower()
+            if present(path):
+                try:
+                    rows = list(csv.reader(io.StringIO(read_inside(self.src, path).decode("utf-8"), newline="")))
+                except (ItemError, UnicodeDecodeError, csv.Error) as exc:
+                    raise UserError(f"{path} is unreadable ({exc}); fix or remove it and rerun") from None
+                for row in rows:
+                    if len(row) >= 2 and row[1].strip().upper() in ("TRAIN", "TEST"):
+                        self._splits[row[0].strip()] = row[1].strip().lower()
         return self._splits
 
     def load_object(self, object_id: str) -> SourceObject:
         root = safe_join(self.src, object_id)
-        try:
-            meta = json.loads((root / "metadata.json").read_text())
-            cams = meta["views"]
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise ItemError(f"metadata.json is unreadable or has no views ({exc})") from None
+        meta = read_json_inside(root, root / "metadata.json", "metadata.json")
+        cams = meta.get("views")
+        if not isinstance(cams, list):
+            raise ItemError("metadata.json has no list of views")
         views, errors = [], []
-        render_root = root / "render"
+        render_root = inside(root, root / "render")
         for scene_dir in sorted(p for p in render_root.iterdir() if p.is_dir()):
             scene = scene_dir.name
-            for image in sorted(scene_dir.glob("render_*.jpg"), key=lambda p: _index(p.stem)):
+            inside(root, scene_dir)  # listing a folder outside would read outside the source
+            for image in sorted(scene_dir.glob("render_*.jpg"), key=_view_order):
                 v = _index(image.stem)
                 name = f"{scene}_{v}"
                 if v is None or v >= len(cams) or not isinstance(cams[v], dict):
@@ -118,7 +139,8 @@ class AboLayout:
                     depth=_first(root, scene, "depth", f"depth_{v}.exr"), depth_invalid_above=ABO_DEPTH_BACKGROUND,
                 ))
         return SourceObject(object_id=object_id, views=views, mass_kg=self.masses().get(object_id),
-                            split=self.splits().get(object_id), view_errors=errors, source=f"abo:{object_id}")
+                            split=self.splits().get(object_id), view_errors=errors, source=f"abo:{object_id}",
+                            root=root)
 
 
 def _index(stem: str) -> int | None:
@@ -126,9 +148,14 @@ def _index(stem: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
+def _view_order(image: Path) -> tuple[bool, int, str]:
+    v = _index(image.stem)  # names without an index sort last (and fail as views)
+    return v is None, v or 0, image.name
+
+
 def _first(root: Path, scene: str, kind: str, filename: str) -> Path | None:
     # Per-scene folders (kind/<scene>/file) when present, else kind/file.
     for candidate in (root / kind / scene / filename, root / kind / filename):
-        if candidate.is_file():
+        if present(candidate):
             return candidate
     return None

@@ -1,12 +1,11 @@
 """NeRF2Physics ABO-500 scenes (docs/layouts.md, `abo500`)."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-from physlabel.errors import ItemError
-from physlabel.fsutil import safe_join
-from physlabel.ingest.common import SourceObject, SourceView, flip_yz_axes
+from physlabel.errors import ItemError, UserError
+from physlabel.fsutil import inside, safe_join
+from physlabel.ingest.common import SourceObject, SourceView, flip_yz_axes, present, read_json_inside, read_source_json
 
 _SPLIT_NAMES = {"train": "train", "val": "validation", "validation": "validation", "test": "test"}
 
@@ -23,6 +22,15 @@ class Abo500Layout:
     def detect(src: Path) -> bool:
         return (Path(src) / "scenes").is_dir() and (Path(src) / "splits.json").is_file()
 
+    def preload(self) -> None:
+        """Read the files every object shares, so a bad one stops the ingest before any object."""
+        try:
+            inside(self.src, self.src / "scenes")
+        except ItemError as exc:
+            raise UserError(f"{self.src}: {exc}") from None
+        self.splits()
+        self.weights()
+
     def list_objects(self) -> list[str]:
         return sorted(p.name for p in (self.src / "scenes").iterdir() if p.is_dir())
 
@@ -30,9 +38,12 @@ class Abo500Layout:
         if self._splits is None:
             self._splits = {}
             path = self.src / "splits.json"
-            if path.is_file():
-                for key, scenes in json.loads(path.read_text()).items():
+            if present(path):
+                doc = read_source_json(self.src, path)
+                for key, scenes in doc.items():
                     split = _SPLIT_NAMES.get(key)
+                    if split and (not isinstance(scenes, list) or not all(isinstance(s, str) for s in scenes)):
+                        raise UserError(f"{path}: {key!r} must list scene names; fix or remove it and rerun")
                     for scene in scenes if split else []:
                         self._splits[scene] = split
         return self._splits
@@ -40,16 +51,19 @@ class Abo500Layout:
     def weights(self) -> dict[str, float]:
         if self._weights is None:
             path = self.src / "filtered_product_weights.json"
-            self._weights = json.loads(path.read_text()) if path.is_file() else {}
+            self._weights = read_source_json(self.src, path) if present(path) else {}
+            for item, kg in self._weights.items():
+                if isinstance(kg, bool) or not isinstance(kg, (int, float)):
+                    raise UserError(f"{path}: the weight of {item!r} is {kg!r}, not a number in kg; "
+                                    "fix or remove it and rerun")
         return self._weights
 
     def load_object(self, object_id: str) -> SourceObject:
         root = safe_join(self.src / "scenes", object_id)
-        try:
-            tf = json.loads((root / "transforms.json").read_text())
-            frames = tf["frames"]
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise ItemError(f"transforms.json is unreadable or has no frames ({exc})") from None
+        tf = read_json_inside(root, root / "transforms.json", "transforms.json")
+        frames = tf.get("frames")
+        if not isinstance(frames, list):
+            raise ItemError("transforms.json has no list of frames")
         views, errors = [], []
         for i, frame in enumerate(frames):
             try:
@@ -71,4 +85,5 @@ class Abo500Layout:
         item_id = object_id.split("_")[0]
         mass = self.weights().get(item_id)
         return SourceObject(object_id=object_id, views=views, mass_kg=float(mass) if mass is not None else None,
-                            split=self.splits().get(object_id), view_errors=errors, source=f"abo500:{object_id}")
+                            split=self.splits().get(object_id), view_errors=errors, source=f"abo500:{object_id}",
+                            root=root)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -9,8 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from physlabel.errors import ItemError
-from physlabel.fsutil import atomic_write_bytes, atomic_path
+from physlabel.errors import ItemError, UserError
+from physlabel.fsutil import atomic_write_bytes, atomic_path, read_inside
+from physlabel.holdout import split_of
 from physlabel.imageio import load_depth, load_image, load_mask, read_label_png, write_label_png
 from physlabel.material_table import MaterialTable
 from physlabel.shards import SPLITS
@@ -42,6 +44,33 @@ class SourceObject:
     gt_parts: dict[str, dict[str, Any]] | None = None  # part id (str) -> material, shore, ...
     view_errors: list[dict[str, str]] = field(default_factory=list)  # found while listing
     source: str = ""
+    root: Path | None = None  # the folder every file of the object must lie in (default: each file's own)
+
+
+def present(path: Path) -> bool:
+    """A file, or a link of any kind: links are kept so that reading them checks where they lead."""
+    return path.is_file() or path.is_symlink()
+
+
+def read_json_inside(root: Path, path: Path, what: str) -> dict:
+    """A JSON object from `path`, read under the containment check of `root` (ItemError if bad)."""
+    data = read_inside(root, path)
+    try:
+        doc = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ItemError(f"{what} is not valid JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise ItemError(f"{what} must hold a JSON object")
+    return doc
+
+
+def read_source_json(src: Path, path: Path) -> dict:
+    """A file that every object of the source shares: a bad one stops the ingest (UserError)
+    before any object is written, instead of failing or silently changing each object."""
+    try:
+        return read_json_inside(src, path, path.name)
+    except ItemError as exc:
+        raise UserError(f"{path}: {exc}; fix or remove it and rerun") from None
 
 
 def hash_split(object_id: str, fractions: tuple[float, float, float] = SPLIT_FRACTIONS) -> str:
@@ -98,9 +127,14 @@ def validate_camera(view: SourceView, size: tuple[int, int]) -> tuple[list | Non
     return K, c2w
 
 
-def _ingest_view(ws: Workspace, object_id: str, view: SourceView, gt_ids: set[int] | None) -> dict[str, Any]:
+def _ingest_view(ws: Workspace, obj: SourceObject, view: SourceView, gt_ids: set[int] | None) -> dict[str, Any]:
     check_id("view name", view.name)
-    img = load_image(view.image)
+    object_id = obj.object_id
+
+    def read(path: Path) -> bytes:  # every source byte comes through the containment check
+        return read_inside(obj.root or path.parent, path)
+
+    img = load_image(view.image, data=read(view.image))
     size = img.size
     K, c2w = validate_camera(view, size)
     folder = ws.object_dir(object_id) / "views"
@@ -109,7 +143,7 @@ def _ingest_view(ws: Workspace, object_id: str, view: SourceView, gt_ids: set[in
                              "K": K, "c2w": c2w, "mask": None, "depth": None, "gt_parts": None}
     mask = None
     if view.mask is not None:
-        mask = load_mask(view.mask, size, view.mask_threshold)
+        mask = load_mask(view.mask, size, view.mask_threshold, data=read(view.mask))
     elif img.alpha is not None:
         mask = img.alpha > 0
     if mask is not None:
@@ -118,13 +152,13 @@ def _ingest_view(ws: Workspace, object_id: str, view: SourceView, gt_ids: set[in
         atomic_write_bytes(folder / f"{view.name}.mask.png", write_label_png(mask.astype(np.uint8) * 255))
         entry["mask"] = f"views/{view.name}.mask.png"
     if view.depth is not None:
-        depth = load_depth(view.depth, size, invalid_above=view.depth_invalid_above)
+        depth = load_depth(view.depth, size, invalid_above=view.depth_invalid_above, data=read(view.depth))
         with atomic_path(folder / f"{view.name}.depth.npy") as tmp:
             with open(tmp, "wb") as f:
                 np.save(f, depth, allow_pickle=False)
         entry["depth"] = f"views/{view.name}.depth.npy"
     if view.gt_parts is not None:
-        parts = read_label_png(view.gt_parts)
+        parts = read_label_png(view.gt_parts, data=read(view.gt_parts))
         if (parts.shape[1], parts.shape[0]) != size:
             raise ItemError(f"view {view.name}: ground-truth part map is {parts.shape[1]}x{parts.shape[0]}, image is {size[0]}x{size[1]}")
         unknown = set(np.unique(parts).tolist()) - {0} - (gt_ids or set())
@@ -169,15 +203,14 @@ def ingest_object(ws: Workspace, obj: SourceObject, *, views: int | None = None)
     entries, failed = [], list(obj.view_errors)
     for view in pick_evenly(obj.views, views):
         try:
-            entries.append(_ingest_view(ws, obj.object_id, view, gt_ids))
+            entries.append(_ingest_view(ws, obj, view, gt_ids))
         except ItemError as exc:
             failed.append({"view": view.name, "reason": str(exc)})
     if not entries:
         raise ItemError(f"no usable views ({failed[0]['reason']})")
     return {
         "object_id": obj.object_id, "source": obj.source,
-        "split": obj.split or hash_split(obj.object_id),
-        "split_from": "source" if obj.split else "hash",
+        **split_of(ws, obj.object_id, obj.split or hash_split(obj.object_id), "source" if obj.split else "hash"),
         "mass_kg": float(obj.mass_kg) if obj.mass_kg is not None else None,
         "views": entries, "failed_views": failed, "gt": {"parts": gt} if gt is not None else None,
     }

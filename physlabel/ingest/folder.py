@@ -1,31 +1,20 @@
 """The generic layout: SRC/<object_id>/ of view images (docs/layouts.md, `folder`)."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from physlabel.errors import ItemError
-from physlabel.fsutil import safe_join
-from physlabel.ingest.common import SourceObject, SourceView
+from physlabel.fsutil import printable, safe_join
+from physlabel.ingest.common import SourceObject, SourceView, present, read_json_inside
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg")
 DEPTH_EXTS = (".npy", ".png", ".exr")
 
 
-def _read_json(path: Path, what: str) -> dict:
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ItemError(f"{what} is not valid JSON ({exc})") from None
-    if not isinstance(doc, dict):
-        raise ItemError(f"{what} must hold a JSON object")
-    return doc
-
-
 def _first_existing(folder: Path, stem: str, exts: tuple[str, ...]) -> Path | None:
     for ext in exts:
         p = folder / f"{stem}{ext}"
-        if p.is_file():
+        if present(p):
             return p
     return None
 
@@ -44,14 +33,15 @@ class FolderLayout:
         images: dict[str, Path] = {}
         errors: list[dict[str, str]] = []
         for p in sorted(root.iterdir()):
-            if p.is_file() and p.suffix.lower() in IMAGE_EXTS:
+            if present(p) and p.suffix.lower() in IMAGE_EXTS:
                 if p.stem in images:
-                    errors.append({"view": p.stem, "reason": f"two images for view {p.stem} ({images[p.stem].name}, {p.name}); kept the first"})
+                    errors.append({"view": printable(p.stem), "reason": f"two images for view {printable(p.stem)} "
+                                   f"({printable(images[p.stem].name)}, {printable(p.name)}); kept the first"})
                     continue
                 images[p.stem] = p
         cameras = {}
-        if (root / "cameras.json").is_file():
-            cams = _read_json(root / "cameras.json", "cameras.json").get("views", {})
+        if present(root / "cameras.json"):
+            cams = read_json_inside(root, root / "cameras.json", "cameras.json").get("views", {})
             if not isinstance(cams, dict):
                 raise ItemError("cameras.json: 'views' must map view names to cameras")
             cameras = cams
@@ -61,10 +51,10 @@ class FolderLayout:
                     images.setdefault(name, path)
                 if name not in images:
                     errors.append({"view": name, "reason": f"missing view: cameras.json names {name} but no image exists"})
-        meta = _read_json(root / "meta.json", "meta.json") if (root / "meta.json").is_file() else {}
+        meta = read_json_inside(root, root / "meta.json", "meta.json") if present(root / "meta.json") else {}
         gt = None
-        if (root / "gt" / "parts.json").is_file():
-            gt = _read_json(root / "gt" / "parts.json", "gt/parts.json").get("parts")
+        if present(root / "gt" / "parts.json"):
+            gt = read_json_inside(root, root / "gt" / "parts.json", "gt/parts.json").get("parts")
             if not isinstance(gt, dict):
                 raise ItemError("gt/parts.json must hold {\"parts\": {id: {...}}}")
         views = []
@@ -83,7 +73,7 @@ class FolderLayout:
         if not views and not errors:
             errors.append({"view": "-", "reason": f"no view images ({', '.join(IMAGE_EXTS)}) in {object_id}/"})
         return SourceObject(object_id=object_id, views=views, mass_kg=meta.get("mass_kg"), split=meta.get("split"),
-                            gt_parts=gt, view_errors=errors, source=f"folder:{object_id}")
+                            gt_parts=gt, view_errors=errors, source=f"folder:{object_id}", root=root)
 
     @staticmethod
     def detect(src: Path) -> bool:

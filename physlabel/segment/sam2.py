@@ -13,11 +13,14 @@ from pathlib import Path
 import numpy as np
 
 from physlabel.errors import UserError
+from physlabel.fsutil import model_folder_kind
 from physlabel.segment.postprocess import masks_to_labels
 
 HINT = ("pass --model with a local SAM2 folder (transformers save_pretrained layout) or a hub id "
         "already in the local Hugging Face cache, e.g. facebook/sam2.1-hiera-tiny fetched beforehand "
         "with `huggingface-cli download facebook/sam2.1-hiera-tiny`")
+
+SAM2_MODEL_TYPES = ("sam2", "sam2_video")  # config.json model_type of the folders Sam2Model loads
 
 
 @dataclass(frozen=True)
@@ -55,6 +58,10 @@ class Sam2Backend:
         if local.exists():
             if not (local / "config.json").is_file():
                 raise UserError(f"SAM2 model folder {local} has no config.json; {HINT}")
+            kind = model_folder_kind(local)
+            if kind is not None and kind.split()[0] not in SAM2_MODEL_TYPES:
+                raise UserError(f"model folder {local} holds a {kind} model; the sam2 backend needs a SAM2 model "
+                                f"(model_type {' or '.join(SAM2_MODEL_TYPES)}, Sam2Model); {HINT}")
             source = str(local)
         elif source.startswith((".", "/", "~")) or os.sep in source and source.count("/") > 1:
             raise UserError(f"SAM2 model folder {source} does not exist; {HINT}")

@@ -17,7 +17,6 @@ from typing import Any, Iterator, Mapping
 
 import cv2
 import numpy as np
-import pyarrow.parquet as pq
 import torch
 from torch.utils.data import IterableDataset, get_worker_info
 
@@ -45,7 +44,7 @@ def split_files(data_dir: Path, split: str) -> list[Path]:
 
 def count_rows(files: list[Path]) -> int:
     """Rows in the files, from Parquet metadata only."""
-    return sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+    return sum(shards.open_shard(f).metadata.num_rows for f in files)
 
 
 def _centre_square(a: np.ndarray) -> np.ndarray:
@@ -84,7 +83,7 @@ class ShardStream(IterableDataset):
         self.shuffle, self.shuffle_buffer, self.seed = shuffle, shuffle_buffer, seed
         self.rank, self.world_size = rank, world_size
         self.epoch = 0
-        self.units = [(str(f), rg) for f in files for rg in range(pq.ParquetFile(f).metadata.num_row_groups)]
+        self.units = [(str(f), rg) for f in files for rg in range(shards.open_shard(f).metadata.num_row_groups)]
         self.num_rows = count_rows(files)
 
     def set_epoch(self, epoch: int) -> None:
@@ -102,7 +101,7 @@ class ShardStream(IterableDataset):
 
     def _rows(self) -> Iterator[dict[str, Any]]:
         for path, rg in self._my_units():
-            pf = pq.ParquetFile(path)
+            pf = shards.open_shard(path)
             cols = [c for c in COLUMNS if c in pf.schema_arrow.names]
             for row in pf.read_row_group(rg, columns=cols).to_pylist():
                 if self.split is None or row.get("split", self.split) == self.split:
