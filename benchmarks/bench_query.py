@@ -65,7 +65,7 @@ def main() -> None:
 
         ws = fresh_workspace(tmp / "template", tmp / "ws_http")
         # The server runs in its own process, as a real one would, so its CPU is not ours.
-        server = subprocess.Popen([sys.executable, "-m", "physlabel.vlm.fake_server", "--delay", str(args.delay)],
+        server = subprocess.Popen([sys.executable, "-m", "physlabel.vlm.fake_server", "--delay", str(args.delay), "--model", "bench"],
                                   stdout=subprocess.PIPE, text=True)
         try:
             url = server.stdout.readline().strip()

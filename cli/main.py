@@ -21,7 +21,7 @@ COMMANDS = [
     ("query_cmd", "query"),
     ("refine_cmd", "refine"),
     ("stage_cmds", "rasterize"),
-    ("stage_cmds", "run"),
+    ("run_cmd", "run"),
     ("status_cmd", "status"),
     ("score_cmd", "score"),
     ("materials_cmd", "materials"),

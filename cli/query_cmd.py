@@ -8,7 +8,7 @@ from physlabel.stages.runner import run_stage
 from physlabel.workspace import Workspace
 
 from physlabel.cli.executor_options import executor_kwargs, executor_options
-from physlabel.cli.common import force_option, print_report, quiet_option, workers_option
+from physlabel.cli.common import finish, force_option, quiet_option, workers_option
 from physlabel.cli.vlm_options import backend_options, pop_vlm_options, vlm_options
 
 
@@ -42,8 +42,9 @@ def query(ws, min_confidence, panel_size, panel_format, save_panels, prompt_vers
     stage = QueryStage(backend=backend, backend_options=options, min_confidence=min_confidence,
                        panel_size=panel_size, panel_format=panel_format, save_panels=save_panels,
                        prompt_version=prompt_version)
-    print_report(run_stage(workspace, stage, force=force, workers=workers, progress=not quiet,
-                           **executor_kwargs(executor, ray_address, cpus_per_worker, gpus_per_worker)))
+    report = run_stage(workspace, stage, force=force, workers=workers, progress=not quiet,
+                       **executor_kwargs(executor, ray_address, cpus_per_worker, gpus_per_worker))
     summary = workspace.read_report("query") or {}
     click.echo(f"calls made {summary.get('calls_made', 0)}, cached {summary.get('calls_cached', 0)}; "
                f"answers {summary.get('answers', {})}")
+    finish(report)

@@ -8,7 +8,7 @@ from physlabel.stages.runner import run_stage
 from physlabel.workspace import Workspace
 
 from physlabel.cli.executor_options import executor_kwargs, executor_options
-from physlabel.cli.common import force_option, print_report, quiet_option, workers_option
+from physlabel.cli.common import finish, force_option, quiet_option, workers_option
 from physlabel.cli.vlm_options import backend_options, pop_vlm_options, vlm_options
 
 
@@ -31,8 +31,9 @@ def refine(ws, refine_noise, tile_size, no_composite, prompt_version, preview, f
 
     Groups (view, part) pairs into tracks (geometrically with depth and cameras, else by
     appearance), asks the model to correct inconsistent parts on a composite of all views,
-    then takes a majority vote per track. Single-view objects, parts seen once and objects
-    whose composite call fails keep their raw labels, marked as not refined.
+    then takes a majority vote per track. Single-view objects and parts seen once keep
+    their raw labels, marked as not refined. An object whose composite call fails on the
+    server keeps the vote's labels, is counted as incomplete and is asked again next run.
     """
     workspace = Workspace.open(ws)
     vlm = pop_vlm_options(opts)
@@ -43,5 +44,12 @@ def refine(ws, refine_noise, tile_size, no_composite, prompt_version, preview, f
         click.echo("refine: mock backend - corrections come from ground truth, not a model", err=True)
     stage = RefineStage(backend=backend, backend_options=options, tile_size=tile_size, composite=not no_composite,
                         prompt_version=prompt_version, preview=preview)
-    print_report(run_stage(workspace, stage, force=force, workers=workers, progress=not quiet,
-                           **executor_kwargs(executor, ray_address, cpus_per_worker, gpus_per_worker)))
+    report = run_stage(workspace, stage, force=force, workers=workers, progress=not quiet,
+                       **executor_kwargs(executor, ray_address, cpus_per_worker, gpus_per_worker))
+    summary = workspace.read_report("refine") or {}
+    composite = summary.get("composite", {})
+    if composite:
+        failures = "; ".join(f"{n}x {r}" for r, n in summary.get("composite_failures", {}).items())
+        click.echo(f"composite calls: {composite}; corrections {summary.get('corrections', 0)}"
+                   + (f"\n  composite failures (vote labels kept): {failures}" if failures else ""))
+    finish(report)

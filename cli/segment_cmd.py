@@ -4,7 +4,7 @@ from __future__ import annotations
 import click
 
 from physlabel.cli.executor_options import executor_kwargs, executor_options
-from physlabel.cli.common import force_option, print_report, quiet_option, workers_option
+from physlabel.cli.common import device_option, finish, force_option, quiet_option, workers_option
 
 
 @click.command("segment")
@@ -18,7 +18,7 @@ from physlabel.cli.common import force_option, print_report, quiet_option, worke
 @click.option("--points-per-batch", type=click.IntRange(1), default=64, show_default=True, help="sam2: prompts per forward pass.")
 @click.option("--iou-thresh", type=click.FloatRange(0, 1), default=0.88, show_default=True, help="sam2: predicted-IoU threshold.")
 @click.option("--stability-thresh", type=click.FloatRange(0, 1), default=0.95, show_default=True, help="sam2: stability-score threshold.")
-@click.option("--device", default="auto", show_default=True, help="sam2: torch device (auto = cuda when present).")
+@device_option(help="sam2: torch device (auto = cuda when present).")
 @click.option("--superpixels", type=click.IntRange(4), default=800, show_default=True, help="classical: watershed seeds per view.")
 @click.option("--merge-threshold", type=click.FloatRange(0), default=None,
               help="classical: merge cost (about a Lab distance) where merging stops; higher = fewer parts "
@@ -59,4 +59,4 @@ def segment(ws, backend, model, points_per_side, points_per_batch, iou_thresh, s
         use_depth=not no_depth, preview=preview)
     report = segment_ws(Workspace.open(ws), cfg, force=force, workers=workers, progress=not quiet,
                         **executor_kwargs(executor, ray_address, cpus_per_worker, gpus_per_worker))
-    print_report(report)
+    finish(report)

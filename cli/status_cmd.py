@@ -5,25 +5,44 @@ import json
 
 import click
 
-from physlabel.status import workspace_status
+from physlabel.status import BLOCKED, DONE, FAILED, INCOMPLETE, PENDING, STALE, workspace_status
 from physlabel.workspace import Workspace
+
+from physlabel.cli.common import json_option
 
 
 @click.command("status")
 @click.argument("ws", type=click.Path(file_okay=False))
-@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@json_option()
 @click.option("--reasons", type=click.IntRange(0), default=5, show_default=True,
-              help="Failure reasons listed per stage.")
+              help="Objects listed per state with their reason (failed, stale, incomplete, blocked).")
 def status(ws, as_json, reasons):
-    """Per stage: objects done, failed (with reason) and pending."""
+    """Per stage: objects done, stale (and what changed), failed (why), incomplete,
+    blocked (by which stage) and pending; who holds the workspace lock; the pipeline
+    configuration of the last `physlabel run`."""
     result = workspace_status(Workspace.open(ws))
     if as_json:
         click.echo(json.dumps(result, indent=2))
         return
     click.echo(f"workspace {ws}: {result['objects']} objects ingested")
+    if result["lock"]:
+        click.echo(f"  in use by {result['lock']}")
     for stage, s in result["stages"].items():
-        click.echo(f"  {stage:<10} {s['done']:>6} done  {s['failed']:>5} failed  {s['pending']:>6} pending")
-        for object_id, reason in list(s["failures"].items())[:reasons]:
-            click.echo(f"      {object_id}: {reason}")
+        shown = "  ".join(f"{s[state]:>5} {state}" for state in (DONE, STALE, FAILED, INCOMPLETE, BLOCKED, PENDING)
+                          if s[state] or state in (DONE, FAILED, PENDING))
+        click.echo(f"  {stage:<10} {shown}")
+        listed = [(FAILED, s["failures"])] + [(state, s["details"].get(state, {})) for state in (STALE, INCOMPLETE, BLOCKED)]
+        for state, entries in listed:
+            for object_id, reason in list(entries.items())[:reasons]:
+                click.echo(f"      {state} {object_id}: {reason}")
+            if len(entries) > reasons:
+                click.echo(f"      ... {len(entries) - reasons} more {state}")
         if s["view_failures"]:
             click.echo(f"      ({s['view_failures']} views failed inside finished objects)")
+    if result["pipeline"]:
+        p = result["pipeline"]
+        click.echo(f"pipeline configuration (physlabel run, {p.get('written', '?')}"
+                   + (f", from {p['config_file']}" if p.get("config_file") else "") + "):")
+        for stage, options in p.get("stages", {}).items():
+            set_options = ", ".join(f"{k}={v}" for k, v in options.items() if v not in (None, False))
+            click.echo(f"  {stage:<10} {set_options}")

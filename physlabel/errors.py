@@ -30,3 +30,14 @@ def storage_error(exc: BaseException) -> "WorkspaceError | None":
         return WorkspaceError(f"cannot write the workspace: {exc.strerror}{where}; finished objects are kept, "
                               "free space or fix permissions and rerun to resume")
     return None
+
+
+class TransientError(ItemError):
+    """An item failed because something outside it failed (server refused or timed out,
+    HTTP 5xx/429 after the retries): recorded as failed, retried by the next run, and the
+    command exits non-zero."""
+
+
+class ServiceUnavailable(UserError):
+    """The model server cannot be used at all (not answering, not serving the model): the
+    stage stops with one line instead of failing every remaining item."""

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -135,6 +136,12 @@ def write_label_png(ids: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
+# numpy parses a .npy header with ast.literal_eval, and CPython's ast module before 3.11.8
+# is not thread-safe (SystemError "AST constructor recursion depth mismatch" when threads
+# parse at once, seen in refine's object threads): one header at a time.
+_NPY_HEADER_LOCK = threading.Lock()
+
+
 def load_depth(path: str | Path, size: tuple[int, int] | None = None, *,
                invalid_above: float | None = None, data: bytes | None = None) -> np.ndarray:
     """Metric depth in metres (float32); 0 where unknown. .npy (m), .png (uint16 mm), .exr (m)."""
@@ -142,7 +149,8 @@ def load_depth(path: str | Path, size: tuple[int, int] | None = None, *,
     suffix = path.suffix.lower()
     try:
         if suffix == ".npy":
-            depth = np.load(path if data is None else io.BytesIO(data), allow_pickle=False)
+            with _NPY_HEADER_LOCK:
+                depth = np.load(path if data is None else io.BytesIO(data), allow_pickle=False)
         elif suffix == ".png":
             raw = _imread(path, data, cv2.IMREAD_UNCHANGED)
             if raw is None or raw.dtype != np.uint16:

@@ -36,14 +36,23 @@ def shore_midpoint(answer: dict[str, Any]) -> float | None:
 
 
 def resolve_source(ws: Workspace, object_id: str, source: str) -> str:
-    """The concrete source `auto` means for this object (refined, else raw)."""
+    """The concrete source `auto` means for this object: refined, else raw when refine was
+    never run on it. A refine that failed is never papered over with the raw labels."""
     if source != "auto":
         return source
     if ws.has_record("refine", object_id):
         return "refined"
+    failed = ws.failures("refine").get(object_id)
+    if failed:
+        raise ItemError(f"refine failed ({failed}); rerun `physlabel refine`, or rasterize with --labels raw")
     if ws.has_record("query", object_id):
         return "raw"
     raise ItemError("no labels yet: run `physlabel query` (and `refine`) first")
+
+
+def usable_label_count(ws: Workspace, object_id: str, source: str) -> int:
+    """Parts with a label the shards can use (accepted answer, refined label or ground truth)."""
+    return len(part_labels(ws, object_id, source))
 
 
 def upstream_stages(source: str) -> tuple[str, ...]:

@@ -5,8 +5,11 @@
     WS/objects/<id>/object.json   ingest record (views, cameras, mass, split, ground truth)
     WS/objects/<id>/<stage>.json  a stage's record for the object: its completion marker,
                                   written last, after the stage's files
-    WS/failures/<stage>/<id>.json why a stage failed on an object (cleared on success)
+    WS/failures/<stage>/<id>.json why a stage failed on an object, and the kind of failure
+                                  (cleared on success)
     WS/reports/<stage>.json       the last run's configuration and counters
+    WS/pipeline.json              the effective configuration of the last `physlabel run`
+    WS/.lock                      the one-writer lock (physlabel/lock.py)
     WS/shards/                    training shards (rasterize)
 
 Layout details: docs/workspace.md.
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import re
+import time
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -26,6 +30,7 @@ from physlabel.material_table import MaterialTable, load_table, table_to_toml
 
 FORMAT_VERSION = 1
 STAGES = ("ingest", "segment", "query", "refine", "rasterize")
+UPSTREAM = {"segment": "ingest", "query": "segment", "refine": "query"}  # the per-object chain
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,199}$")
 
 
@@ -58,7 +63,7 @@ class Workspace:
         ws = cls(Path(root))
         if not ws.info_path.is_file():
             raise UserError(f"{root} is not a physlabel workspace (no workspace.json); run `physlabel ingest SRC {root}` first")
-        fmt = read_json(ws.info_path).get("format")
+        fmt = ws.info.get("format")
         if fmt != FORMAT_VERSION:
             raise UserError(f"{root}: workspace format {fmt} is not supported (expected {FORMAT_VERSION})")
         return ws
@@ -69,11 +74,24 @@ class Workspace:
 
     @cached_property
     def info(self) -> dict[str, Any]:
-        return read_json(self.info_path)
+        try:
+            info = read_json(self.info_path)
+        except (OSError, ValueError) as exc:  # empty, truncated or not JSON (UnicodeDecodeError too)
+            info = exc
+        if not isinstance(info, dict):
+            why = f"({str(info).splitlines()[0][:120]})" if isinstance(info, Exception) else "(not a JSON object)"
+            raise UserError(f"{self.info_path} is corrupt {why}; restore it, or delete it and rerun "
+                            f"`physlabel ingest SRC {self.root}` to rewrite it (ingested objects are kept)")
+        return info
 
     @cached_property
     def materials(self) -> MaterialTable:
         return load_table(self.root / "materials.toml")
+
+    @cached_property
+    def materials_fingerprint(self) -> str:
+        """Hash of the workspace's material table: part of every stage's configuration."""
+        return hashlib.sha256((self.root / "materials.toml").read_bytes()).hexdigest()[:16]
 
     # --- objects -------------------------------------------------------------------------
     def object_dir(self, object_id: str) -> Path:
@@ -119,6 +137,20 @@ class Workspace:
     def remove_record(self, stage: str, object_id: str) -> None:
         self.record_path(stage, object_id).unlink(missing_ok=True)
 
+    def stale_link(self, stage: str, object_id: str) -> str | None:
+        """The first stage along the chain below `stage` whose record changed after the
+        record that consumed it was written (the object's `stage` result is then stale), or
+        None when the chain is current. Only meaningful where `stage` has a record."""
+        while stage in UPSTREAM:
+            record = self.read_record(stage, object_id)
+            upstream = UPSTREAM[stage]
+            if record is None:
+                return stage
+            if record.get("upstream") != self.record_fingerprint(upstream, object_id):
+                return upstream
+            stage = upstream
+        return None
+
     # --- failures ------------------------------------------------------------------------
     def failure_path(self, stage: str, object_id: str) -> Path:
         try:
@@ -127,26 +159,47 @@ class Workspace:
             name = "_invalid-" + hashlib.sha1(str(object_id).encode()).hexdigest()[:12]
         return self.root / "failures" / stage / f"{name}.json"
 
-    def record_failure(self, stage: str, object_id: str, reason: str) -> None:
-        atomic_write_json(self.failure_path(stage, object_id), {"object_id": object_id, "stage": stage, "reason": reason})
+    def record_failure(self, stage: str, object_id: str, reason: str, *, kind: str = "item") -> None:
+        atomic_write_json(self.failure_path(stage, object_id),
+                          {"object_id": object_id, "stage": stage, "reason": reason, "kind": kind,
+                           "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
 
     def clear_failure(self, stage: str, object_id: str) -> None:
         self.failure_path(stage, object_id).unlink(missing_ok=True)
 
     def failures(self, stage: str) -> dict[str, str]:
+        return {object_id: rec["reason"] for object_id, rec in self.failure_records(stage).items()}
+
+    def failure_records(self, stage: str) -> dict[str, dict[str, Any]]:
+        """object id -> {reason, kind, time} for every recorded failure of `stage`."""
         folder = self.root / "failures" / stage
         out = {}
         for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
             try:
                 rec = read_json(path)
-                out[rec.get("object_id", path.stem)] = rec["reason"]
+                out[rec.get("object_id", path.stem)] = {"reason": rec["reason"], "kind": rec.get("kind", "item"),
+                                                        "time": rec.get("time")}
             except (OSError, ValueError, KeyError):
-                out[path.stem] = "unreadable failure record"
+                out[path.stem] = {"reason": "unreadable failure record", "kind": "item", "time": None}
         return out
 
     # --- reports -------------------------------------------------------------------------
     def write_report(self, stage: str, report: dict[str, Any]) -> None:
         atomic_write_json(self.root / "reports" / f"{stage}.json", report)
+
+    def lock(self, command: str | None = None):
+        """The one-writer lock (`with ws.lock():`); see physlabel/lock.py."""
+        from physlabel.lock import WorkspaceLock
+
+        return WorkspaceLock(self.root, command)
+
+    def write_pipeline(self, config: dict[str, Any]) -> None:
+        """The effective configuration of a `physlabel run` (per stage, every option)."""
+        atomic_write_json(self.root / "pipeline.json", config)
+
+    def read_pipeline(self) -> dict[str, Any] | None:
+        path = self.root / "pipeline.json"
+        return read_json(path) if path.is_file() else None
 
     def read_report(self, stage: str) -> dict[str, Any] | None:
         path = self.root / "reports" / f"{stage}.json"

@@ -109,11 +109,13 @@ def test_retries_are_bounded_and_failures_recorded(tmp_path):
     ws = _ws(tmp_path, n=1, views=1)
     with FakeVLMServer(faults=lambda i: "500") as server:
         opts = {"url": server.url, "model": "m", "concurrency": 2, "max_retries": 2, "backoff_base": 0.01}
-        run_stage(ws, QueryStage(backend="http", backend_options=opts), progress=False)
+        report = run_stage(ws, QueryStage(backend="http", backend_options=opts), progress=False)
         assert len(server.requests) == 2 * 3
-    answers = _answers(ws)["obj00"]
-    assert all(a["status"] == "error" and a["error_kind"] == "http_5xx" for a in answers)
-    assert ws.read_report("query")["failures_by_kind"] == {"http_5xx": 2}
+    # failed calls fail the object (transient: retried next run), never a finished record of errors
+    assert not ws.has_record("query", "obj00")
+    assert report.counts["failed"] == 1 and report.exit_code == 1
+    failure = ws.failure_records("query")["obj00"]
+    assert failure["kind"] == "transient" and "2 of 2 model calls failed (http_5xx" in failure["reason"]
 
 
 def test_low_confidence_is_kept_and_excluded(tmp_path):

@@ -139,7 +139,9 @@ def test_status_reports_rasterized_objects(tmp_path, cli_run):
     cli_run("rasterize", ws.root, "--labels", "gt", "-q")
     out = json.loads(cli_run("status", ws.root, "--json").output)
     assert out["stages"]["rasterize"]["done"] == 2 and out["stages"]["ingest"]["done"] == 2
-    assert out["stages"]["query"]["pending"] == 2
+    assert out["stages"]["segment"]["pending"] == 2  # upstream done, not run yet
+    assert out["stages"]["query"]["blocked"] == 2  # waits for segment
+    assert set(out["stages"]["query"]["details"]["blocked"].values()) == {"by segment (pending)"}
 
 
 def test_score_maps_against_ground_truth(tmp_path, cli_run):

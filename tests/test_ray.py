@@ -16,7 +16,7 @@ from physlabel.ingest import ingest  # noqa: E402
 from physlabel.query.stage import QueryStage  # noqa: E402
 from physlabel.segment.stage import SegmentStage  # noqa: E402
 from physlabel.stages.ray_executor import drive_ray  # noqa: E402
-from physlabel.stages.runner import DONE, FAILED, SKIPPED, _ObjectWork, run_stage  # noqa: E402
+from physlabel.stages.runner import DONE, FAILED, SKIPPED, ObjectWork, Outcome, run_stage  # noqa: E402
 from physlabel.workspace import Workspace  # noqa: E402
 
 N_OBJECTS = 4
@@ -99,11 +99,11 @@ def test_ray_run_equals_local_run_and_resumes(source, local):
     ws = new_ws(source, "ws_ray")
     ids = ws.object_ids()
     for stage in (SegmentStage(), query_stage()):
-        report = drive_ray(stage.name, ids, _ObjectWork(ws, stage, False), **RAY)
+        report = drive_ray(stage.name, ids, ObjectWork.for_stage(ws, stage), **RAY)
         assert report.counts[DONE] == N_OBJECTS and not report.counts[FAILED], report.summary()
         assert records(ws, stage.name) == local[stage.name]
     # A rerun finds everything finished: nothing is redone.
-    report = drive_ray("query", ids, _ObjectWork(ws, query_stage(), False), **RAY)
+    report = drive_ray("query", ids, ObjectWork.for_stage(ws, query_stage()), **RAY)
     assert report.counts[SKIPPED] == N_OBJECTS and report.counts[DONE] == 0
 
 
@@ -111,7 +111,7 @@ def test_killed_worker_loses_only_its_object(source, local, tmp_path):
     ws = new_ws(source, "ws_kill")
     marker = tmp_path / "killed"
     stage = KillOnce(SegmentStage(), "obj01", marker)
-    report = drive_ray("segment", ws.object_ids(), _ObjectWork(ws, stage, False), **RAY)
+    report = drive_ray("segment", ws.object_ids(), ObjectWork.for_stage(ws, stage), **RAY)
     assert marker.read_text() == "died\n"  # the worker really died once
     assert report.counts[DONE] == N_OBJECTS and not report.counts[FAILED], report.summary()
     assert records(ws, "segment") == local["segment"]
@@ -122,7 +122,7 @@ def test_object_that_always_kills_its_worker_is_recorded_failed(source, local, t
     ws = new_ws(source, "ws_poison")
     marker = tmp_path / "killed"
     stage = KillOnce(SegmentStage(), "obj02", marker, always=True)
-    report = drive_ray("segment", ws.object_ids(), _ObjectWork(ws, stage, False), max_actor_restarts=1, **RAY)
+    report = drive_ray("segment", ws.object_ids(), ObjectWork.for_stage(ws, stage), max_actor_restarts=1, **RAY)
     assert marker.read_text() == "died\n" * 2  # first try + one retry
     assert report.counts[DONE] == N_OBJECTS - 1 and report.counts[FAILED] == 1, report.summary()
     reason = ws.failures("segment")["obj02"]
@@ -135,7 +135,7 @@ def test_object_that_always_kills_its_worker_is_recorded_failed(source, local, t
 def test_missing_ray_is_a_one_line_user_error(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError
     with pytest.raises(UserError) as info:
-        drive_ray("segment", ["a"], lambda item: (DONE, None), workers=1, progress=False)
+        drive_ray("segment", ["a"], lambda item: Outcome(DONE), workers=1, progress=False)
     message = str(info.value)
     assert "pip install 'physlabel[ray]'" in message and "\n" not in message
 

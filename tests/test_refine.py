@@ -75,17 +75,29 @@ def test_refinement_repairs_noisy_labels(synth_src, tmp_path):
         assert len(mats) <= 1
 
 
-def test_failed_composite_keeps_raw_labels(synth_src, tmp_path):
+def test_failed_composite_keeps_the_vote_counts_it_and_is_retried(synth_src, tmp_path):
     ws = _ws(synth_src, tmp_path / "ws")
     run_stage(ws, QueryStage(backend="mock", backend_options={"noise": 0.3}), progress=False)
+    n = len(ws.object_ids())
     with FakeVLMServer(faults=lambda i: "500") as server:
         opts = {"url": server.url, "model": "m", "max_retries": 1, "backoff_base": 0.01}
         report = run_stage(ws, RefineStage(backend="http", backend_options=opts), progress=False)
-    assert report.counts["done"] == len(ws.object_ids())
+    # counted and explained, not "done": the run exits non-zero and the report says why
+    assert report.counts["done"] == 0 and report.counts["partial"] == n and report.exit_code == 1
+    assert "composite correction failed (server error (HTTP 500)" in report.summary()
+    assert ws.read_report("refine")["composite"] == {"failed": n}
     for o, rec in ws.iter_records("refine"):
         assert rec["composite"]["status"] == "failed" and rec["composite"]["error_kind"] == "http_5xx"
-        raw = {(a["view"], a["part"]): a["material"] for a in ws.read_record("query", o)["answers"] if a["status"] == "accepted"}
-        assert all(not l["refined"] and l["material"] == raw[(l["view"], l["part"])] for l in rec["labels"])
+        # the vote's labels: every member of a multi-view track carries its winner
+        for t in rec["tracks"]:
+            if t.get("winner") and len(t["members"]) > 1:
+                assert {l["material"] for l in rec["labels"] if l["track"] == t["track"]} == {t["winner"]}
+    # the server is back: the next run asks again and finishes every object
+    with FakeVLMServer() as server:
+        opts = {"url": server.url, "model": "m"}
+        report = run_stage(ws, RefineStage(backend="http", backend_options=opts), progress=False)
+        assert len(server.requests) == n
+    assert report.counts["done"] == n and report.exit_code == 0 and not ws.failures("refine")
 
 
 def test_single_view_objects_get_raw_labels(tmp_path):

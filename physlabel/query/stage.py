@@ -6,6 +6,7 @@ low_confidence, invalid, error). Only accepted answers are used downstream.
 """
 from __future__ import annotations
 
+import collections
 import logging
 import socket
 import statistics
@@ -15,15 +16,16 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
-from physlabel.errors import ItemError, UserError
+from physlabel.errors import ItemError, TransientError, UserError
 from physlabel.fsutil import atomic_write_bytes
 from physlabel.imageio import load_mask, read_label_png, read_rgb
 from physlabel.labels import gt_truth_of_parts
 from physlabel.query.panels import PanelComposer, encode
-from physlabel.vlm.base import VLMRequest, build_backend
+from physlabel.identity import fingerprint
+from physlabel.vlm.base import TRANSIENT_KINDS, VLMRequest, backend_identity, build_backend
 from physlabel.vlm.cache import CallCache
 from physlabel.vlm.client import CallResult, VLMClient
-from physlabel.vlm.prompts import render
+from physlabel.vlm.prompts import load_template, render
 from physlabel.vlm.schema import ERROR, INVALID, part_schema, validate_part_answer
 from physlabel.workspace import Workspace
 
@@ -37,7 +39,8 @@ def cache_path(ws: Workspace) -> Path:
 
 
 class VLMStage:
-    """What the query and refine stages share: a lazily built backend + cached client."""
+    """What the query and refine stages share: a backend built lazily in the process that
+    uses it (never in a driver that only hands out objects) and its cached client."""
 
     name = ""
     upstream = ""
@@ -49,20 +52,25 @@ class VLMStage:
         self.backend_options = dict(backend_options or {})
         self.answer_retries = answer_retries
         self._client: VLMClient | None = None
+        self.identity = backend_identity(backend, self.backend_options)  # hashes local weights once
         if backend == "http":
-            self.client  # fail early on bad options, before any object is touched
+            build_backend(backend, **self.backend_options)  # bad options fail before any object (no model here)
 
     @property
     def object_threads(self) -> int:
         """Objects in flight at once, so the backend's pool never drains between objects."""
-        return max(1, self.client.backend.concurrency // 4)
+        return max(1, self._concurrency // 4)
+
+    @property
+    def _concurrency(self) -> int:
+        return int(self.backend_options.get("concurrency", 8)) if self.backend_name == "http" else 1
 
     @property
     def client(self) -> VLMClient:
         if self._client is None:
             backend = build_backend(self.backend_name, **self.backend_options)
             self._client = VLMClient(backend, None, prompt_version=self.prompt_version,
-                                     answer_retries=self.answer_retries)
+                                     answer_retries=self.answer_retries, identity=self.identity)
         return self._client
 
     def client_for(self, ws: Workspace) -> VLMClient:
@@ -71,10 +79,18 @@ class VLMStage:
             client.cache = CallCache(cache_path(ws))
         return client
 
+    def preflight(self) -> None:
+        """Once, in the driver: an http server must answer and serve the model."""
+        if self.backend_name == "http":
+            build_backend("http", **self.backend_options).check_server()
+
     def backend_config(self) -> dict[str, Any]:
-        backend = self.client.backend
-        return {"backend": backend.name, "model": backend.model, "params": backend.params(),
-                "prompt_version": self.prompt_version}
+        return {**self.identity, "prompt_version": self.prompt_version,
+                "prompt_sha": fingerprint(load_template(self.prompt_version))}
+
+    @property
+    def is_mock(self) -> bool:
+        return self.backend_name == "mock"
 
     def __getstate__(self):
         state = dict(self.__dict__)
@@ -113,7 +129,7 @@ class QueryStage(VLMStage):
         prompt = render(self.prompt_version, vocabulary="\n".join(f"- {m}" for m in vocabulary))
         schema = part_schema(vocabulary)
         gt_parts = (record.get("gt") or {}).get("parts")
-        mock = self.client.backend.name == "mock"
+        mock = self.is_mock
         for view in record["views"]:
             seg = segment.get("views", {}).get(view["name"])
             if not seg or seg.get("status") != "ok":
@@ -171,6 +187,7 @@ class QueryStage(VLMStage):
             raise ItemError("no segmented parts to query" + (f" ({failed_views[0]['reason']})" if failed_views else ""))
         results = [f.result() for f in futures]
         answers = [self._answer(item, result, vocabulary) for item, result in zip(items, results)]
+        check_calls(results)
         return {"answers": answers, "failed_views": failed_views, "mock": client.backend.name == "mock",
                 "calls": {"made": sum(not r.cached for r in results), "cached": sum(r.cached for r in results),
                           "attempts": sum(r.attempts for r in results)},
@@ -187,6 +204,19 @@ class QueryStage(VLMStage):
             return {**base, "status": INVALID, "error_kind": "invalid_answer", "error": checked.error,
                     "raw": result.text[:500]}
         return {**base, **checked.answer, "status": checked.status}
+
+
+def check_calls(results: list[CallResult]) -> None:
+    """An object whose model calls failed is a failed object, never a finished one with
+    `error` answers: transient (server down, slow, overloaded) when any failure was, so the
+    next run asks again; the answers that came back are in the cache and are not re-asked."""
+    failed = [r for r in results if r.text is None]
+    if not failed:
+        return
+    kinds = collections.Counter(r.error_kind for r in failed)
+    first = next(r for r in failed if r.error_kind == kinds.most_common(1)[0][0])
+    text = f"{len(failed)} of {len(results)} model calls failed ({first.error_kind}: {first.error})"
+    raise (TransientError if any(k in TRANSIENT_KINDS for k in kinds) else ItemError)(text)
 
 
 def _gt_part_for(gt_parts: dict, material: str, gt_map: np.ndarray, parts: np.ndarray, pid: int) -> dict | None:

@@ -7,14 +7,14 @@ import numpy as np
 
 from physlabel.errors import ItemError, UserError
 from physlabel.fsutil import atomic_write_bytes
-from physlabel.imageio import read_label_png, read_rgb
+from physlabel.imageio import load_depth, read_label_png, read_rgb
 from physlabel.labels import ACCEPTED, gt_truth_of_parts
 from physlabel.query.panels import encode
 from physlabel.query.stage import VLMStage
 from physlabel.refine.composite import build_composite, parse_corrections, refine_schema
 from physlabel.refine.correspondence import ViewParts, build_tracks
 from physlabel.refine.vote import vote
-from physlabel.vlm.base import VLMRequest
+from physlabel.vlm.base import TRANSIENT_KINDS, VLMRequest
 from physlabel.vlm.prompts import render
 from physlabel.workspace import Workspace
 
@@ -34,7 +34,10 @@ class RefineStage(VLMStage):
 
     @property
     def object_threads(self) -> int:
-        return max(1, self.client.backend.concurrency)  # one composite call per object
+        return max(1, self._concurrency)  # one composite call per object
+
+    def summary(self, ws: Workspace) -> dict[str, Any]:
+        return composite_report(ws)
 
     def config(self) -> dict[str, Any]:
         return {**self.backend_config(), "tile_size": self.tile_size, "composite": self.composite}
@@ -47,7 +50,7 @@ class RefineStage(VLMStage):
             seg = segment.get("views", {}).get(view["name"])
             if not seg or seg.get("status") != "ok":
                 continue
-            depth = np.load(ws.object_file(object_id, view["depth"]), allow_pickle=False) if view.get("depth") else None
+            depth = load_depth(ws.object_file(object_id, view["depth"])) if view.get("depth") else None
             views.append(ViewParts(
                 name=view["name"], parts=read_label_png(ws.object_file(object_id, seg["parts"])),
                 rgb=read_rgb(ws.object_file(object_id, view["image"])), depth=depth,
@@ -68,14 +71,16 @@ class RefineStage(VLMStage):
                 corrections, composite_info = self._correct(ws, object_id, views, raw)
             else:
                 composite_info = {"status": "disabled"}
-        # A failed composite call leaves the raw labels (marked not refined); disabled = vote only.
-        refined = len(views) > 1 and composite_info["status"] in ("ok", "disabled")
-        labels, summaries = vote(tracks.members, raw, corrections, ws.materials, refined=refined)
+        # Without corrections (call failed, answer unusable, disabled) the vote still decides.
+        labels, summaries = vote(tracks.members, raw, corrections, ws.materials, refined=len(views) > 1)
         if self.preview:
             self._write_preview(ws, object_id, views, labels)
-        return {"labels": labels, "tracks": summaries, "correspondence": {"method": tracks.method,
-                "edges": tracks.edges[:500]}, "composite": composite_info,
-                "mock": self.client.backend.name == "mock"}
+        record = {"labels": labels, "tracks": summaries, "correspondence": {"method": tracks.method,
+                  "edges": tracks.edges[:500]}, "composite": composite_info, "mock": self.is_mock}
+        if composite_info["status"] == "failed" and composite_info.get("error_kind") in TRANSIENT_KINDS:
+            # kept with the vote's labels, and asked again by the next run (runner: `incomplete`)
+            record["incomplete"] = f"composite correction failed ({composite_info['reason']}); vote labels kept"
+        return record
 
     def _correct(self, ws: Workspace, object_id: str, views: list[ViewParts], raw: dict) -> tuple[dict, dict]:
         client = self.client_for(ws)
@@ -103,7 +108,7 @@ class RefineStage(VLMStage):
 
     def _hints(self, ws: Workspace, object_id: str, views: list[ViewParts], raw: dict) -> dict[str, Any]:
         """Ground truth for the mock backend only (never sent to a real model)."""
-        if self.client.backend.name != "mock":
+        if not self.is_mock:
             return {}
         by_name = {v["name"]: v for v in ws.object_record(object_id)["views"]}
         truth: dict[tuple[str, int], str] = {}
@@ -118,3 +123,17 @@ class RefineStage(VLMStage):
         text = {(l["view"], l["part"]): ("*" if l["refined"] else "") + l["material"] for l in labels}
         data, _ = encode(build_composite(views, tile=self.tile_size, labels=text).image, "png")
         atomic_write_bytes(ws.object_dir(object_id) / "refine" / "result.png", data)
+
+
+def composite_report(ws: Workspace) -> dict[str, Any]:
+    """How the composite corrections went over the workspace: status counts and reasons."""
+    statuses: dict[str, int] = {}
+    reasons: dict[str, int] = {}
+    corrected = 0
+    for _, rec in ws.iter_records("refine"):
+        info = rec.get("composite", {})
+        statuses[info.get("status", "?")] = statuses.get(info.get("status", "?"), 0) + 1
+        if info.get("status") == "failed":
+            reasons[info.get("reason", "?")] = reasons.get(info.get("reason", "?"), 0) + 1
+        corrected += len(info.get("corrections", []))
+    return {"composite": statuses, "composite_failures": reasons, "corrections": corrected}

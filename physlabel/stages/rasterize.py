@@ -22,16 +22,20 @@ from tqdm import tqdm
 
 from physlabel import __version__
 from physlabel.errors import ItemError, UserError
-from physlabel.fsutil import atomic_write_json, clean_stale_temps, read_json
-from physlabel.labels import LABEL_SOURCES, PartLabel, part_labels, resolve_source, upstream_stages, view_part_map
+from physlabel.fsutil import atomic_write_json, read_json
+from physlabel.labels import (LABEL_SOURCES, PartLabel, part_labels, resolve_source, upstream_stages, usable_label_count,
+                              view_part_map)
+from physlabel.holdout import shard_metadata, workspace_holdout
 from physlabel.material_table import MaterialTable
 from physlabel.physics import YOUNGS_MODES, part_physics
 from physlabel.shards import PROPERTIES, SPLITS, PaletteEntry, make_row, shard_files, shard_name, write_dataset_card, write_shard
-from physlabel.stages.runner import DONE, FAILED, SKIPPED, StageReport, describe_exception
+from physlabel.stages.report import FAILED, ITEM, SKIPPED, WAITING, Outcome, StageReport
+from physlabel.stages.runner import run_item
 from physlabel.workspace import Workspace
 
 log = logging.getLogger(__name__)
 FINGERPRINT_KEY = "physlabel_fingerprint"
+NO_USABLE_LABEL = "no usable label"
 
 
 @dataclass(frozen=True)
@@ -122,6 +126,7 @@ def _object_fingerprint(ws: Workspace, object_id: str, source: str) -> str:
 def plan_shards(ws: Workspace, config: RasterizeConfig) -> tuple[dict[str, Any], dict[str, str]]:
     """The shard plan and the objects left out with their reason."""
     table_hash = hashlib.sha1((ws.root / "materials.toml").read_bytes()).hexdigest()[:12]
+    holdout_meta = shard_metadata(workspace_holdout(ws.info))  # written into every shard (physlabel.holdout)
     by_split: dict[str, list[tuple[str, int, str]]] = {s: [] for s in SPLITS}
     excluded: dict[str, str] = {}
     for object_id in ws.object_ids():
@@ -130,6 +135,11 @@ def plan_shards(ws: Workspace, config: RasterizeConfig) -> tuple[dict[str, Any],
             missing = [s for s in upstream_stages(source) if not ws.has_record(s, object_id)]
             if missing:
                 raise ItemError(f"no {missing[0]} record yet")
+            last = upstream_stages(source)[-1]
+            if (changed := ws.stale_link(last, object_id)) is not None:
+                raise ItemError(f"{last} is stale ({changed} changed since); rerun the stages after {changed}")
+            if not usable_label_count(ws, object_id, source):
+                raise ItemError(f"{NO_USABLE_LABEL} ({source}: no part has an accepted answer)")
             record = ws.object_record(object_id)
         except ItemError as exc:
             excluded[object_id] = str(exc)
@@ -144,7 +154,7 @@ def plan_shards(ws: Workspace, config: RasterizeConfig) -> tuple[dict[str, Any],
             else:
                 groups.append([obj])
         for i, group in enumerate(groups):
-            fp = hashlib.sha1(json.dumps([__version__, table_hash, config.labels, config.youngs,
+            fp = hashlib.sha1(json.dumps([__version__, table_hash, config.labels, config.youngs, holdout_meta,
                                           [g[2] for g in group]]).encode()).hexdigest()
             shards.append({"file": shard_name(split, i, len(groups)), "split": split,
                            "objects": [g[0] for g in group], "rows": sum(g[1] for g in group), "fingerprint": fp})
@@ -163,14 +173,23 @@ def _shard_is_current(path: Path, fingerprint: str) -> bool:
 
 def rasterize(ws: Workspace, config: RasterizeConfig = RasterizeConfig(), *, force: bool = False,
               progress: bool = True) -> StageReport:
-    """Write all shards of the plan that are missing or stale; returns counts per object."""
+    """Write all shards of the plan that are missing or stale; returns counts per object.
+    Objects blocked upstream wait; objects without a usable label fail with that reason."""
+    with ws.lock():  # also removes temporary files a killed run left (never a finished shard)
+        return _rasterize(ws, config, force=force, progress=progress)
+
+
+def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress: bool) -> StageReport:
     start = time.perf_counter()
     report = StageReport(stage="rasterize")
     data_dir = ws.root / "shards" / "data"
     plan, excluded = plan_shards(ws, config)
-    if data_dir.is_dir():
-        clean_stale_temps(data_dir)  # left by a killed run; never a finished shard
-    report.counts["waiting"] += len(excluded)
+    for object_id, reason in excluded.items():
+        if reason.startswith(NO_USABLE_LABEL):
+            ws.record_failure("rasterize", object_id, reason)
+            report.add(Outcome(FAILED, reason, ITEM))
+        else:
+            report.add(Outcome(WAITING))
     atomic_write_json(ws.root / "shards" / "plan.json", plan)
     physics = PhysicsCache(ws.materials, config.youngs)
     counts = {s: {"objects": 0, "rows": 0, "files": 0} for s in SPLITS}
@@ -186,7 +205,8 @@ def rasterize(ws: Workspace, config: RasterizeConfig = RasterizeConfig(), *, for
             else:
                 written = write_shard(path, _shard_rows(ws, shard, config, physics, report, bar),
                                       row_group_size=config.row_group_size,
-                                      extra_metadata={FINGERPRINT_KEY: shard["fingerprint"]})
+                                      extra_metadata={FINGERPRINT_KEY: shard["fingerprint"],
+                                                      **shard_metadata(workspace_holdout(ws.info))})
             c = counts[shard["split"]]
             c["files"] += 1
             c["rows"] += written
@@ -208,30 +228,22 @@ def rasterize(ws: Workspace, config: RasterizeConfig = RasterizeConfig(), *, for
 def _shard_rows(ws: Workspace, shard: dict[str, Any], config: RasterizeConfig, physics: PhysicsCache,
                 report: StageReport, bar: tqdm) -> Iterator[dict[str, Any]]:
     for object_id in shard["objects"]:
-        try:
-            source = resolve_source(ws, object_id, config.labels)
-            rows = _object_rows(ws, object_id, source, physics)
-        except Exception as exc:  # this object is left out of the shard; the others go on
-            reason = describe_exception(exc)
-            ws.record_failure("rasterize", object_id, reason)
-            report.counts[FAILED] += 1
-            report.reasons[reason] += 1
-            continue
-        ws.clear_failure("rasterize", object_id)
-        report.counts[DONE] += 1
-        bar.update(len(rows))
-        yield from rows
+        outcome, rows = run_item(ws, "rasterize", object_id,
+                                 lambda: _object_rows(ws, object_id, resolve_source(ws, object_id, config.labels), physics))
+        report.add(outcome)
+        if outcome.status != FAILED:  # a failed object is left out of the shard; the others go on
+            bar.update(len(rows))
+            yield from rows
 
 
-def shard_objects_done(ws: Workspace) -> set[str]:
-    """Objects whose shard exists with the planned fingerprint (for `physlabel status`)."""
+def current_shard_objects(ws: Workspace, config: RasterizeConfig) -> tuple[set[str], set[str], dict[str, str]]:
+    """(objects whose shard holds their current labels, objects in any shard written so
+    far, objects the plan leaves out with the reason), for `physlabel status`."""
+    plan, excluded = plan_shards(ws, config)
+    data_dir = ws.root / "shards" / "data"
+    current = {o for shard in plan["shards"] if _shard_is_current(data_dir / shard["file"], shard["fingerprint"])
+               for o in shard["objects"]}
     plan_path = ws.root / "shards" / "plan.json"
-    if not plan_path.is_file():
-        return set()
-    plan = read_json(plan_path)
-    failed = set(ws.failures("rasterize"))
-    done: set[str] = set()
-    for shard in plan["shards"]:
-        if _shard_is_current(ws.root / "shards" / "data" / shard["file"], shard["fingerprint"]):
-            done.update(o for o in shard["objects"] if o not in failed)
-    return done
+    written = {o for shard in (read_json(plan_path)["shards"] if plan_path.is_file() else [])
+               if (data_dir / shard["file"]).is_file() for o in shard["objects"]}
+    return current, written, excluded

@@ -1,9 +1,9 @@
 """The Ray executor: per-object stage work on an actor pool, locally or on a cluster.
 
-`drive_ray` is `runner.drive` with Ray underneath. It starts `workers` actors. Each actor
+`RayExecutor` is the local executor's counterpart (stages/executors.py) with Ray underneath. It starts `workers` actors. Each actor
 holds one copy of the work object, so one copy of the stage and of its model, which the
 stage loads the first time it is used in that process. Each actor gets object ids one at a
-time (`threads` at a time when set) and calls the same work (`runner._ObjectWork`) that a
+time (`threads` at a time when set) and calls the same work (`runner.ObjectWork`) that a
 local worker calls. So the actors decide skip / stale / run and write records and failures
 straight into the workspace, which has to sit on a filesystem every node sees at the same
 path. The driver hands out ids, counts the returned statuses and shows progress. It never
@@ -25,12 +25,13 @@ import collections
 import dataclasses
 import logging
 import time
+from dataclasses import dataclass
 from typing import Any, Callable
 
 from tqdm import tqdm
 
 from physlabel.errors import UserError
-from physlabel.stages.runner import FAILED, StageReport, make_tally
+from physlabel.stages.report import FAILED, UNEXPECTED, Outcome, StageReport, make_tally
 from physlabel.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -51,7 +52,7 @@ def import_ray():
 class _StageActor:
     """One Ray worker process. It keeps one work object (stage plus model) for its whole life."""
 
-    def __init__(self, work: Callable[[Any], tuple[str, str | None]]):
+    def __init__(self, work: Callable[[Any], Outcome]):
         self.work = work
 
     def ready(self) -> int:
@@ -59,7 +60,7 @@ class _StageActor:
 
         return os.getpid()
 
-    def run(self, item: Any) -> tuple[str, str | None]:
+    def run(self, item: Any) -> Outcome:
         return self.work(item)
 
 
@@ -97,13 +98,13 @@ def _death_reason(attempts: int) -> str:
             "(crash, out-of-memory kill or lost node; see the Ray logs)")
 
 
-def drive_ray(name: str, items: list[Any], work: Callable[[Any], tuple[str, str | None]], *,
+def drive_ray(name: str, items: list[Any], work: Callable[[Any], Outcome], *,
               workers: int = 1, cpus_per_worker: float = 1, gpus_per_worker: float = 0,
               address: str | None = None, progress: bool = True, max_actor_restarts: int = 2,
               threads: int = 1, startup_timeout: float = STARTUP_TIMEOUT_S) -> StageReport:
-    """Run `work(item) -> (status, reason)` over items on a pool of `workers` Ray actors.
+    """Run `work(item) -> Outcome` over items on a pool of `workers` Ray actors.
 
-    Returns the same StageReport, with the same counts, as `runner.drive`. `address`: a Ray
+    Returns the same StageReport, with the same counts, as the local executor. `address`: a Ray
     cluster address ("auto", "HEAD:6379", "ray://..."). None starts a local cluster, unless
     Ray is already initialised in this process, in which case that cluster is used.
     `threads`: objects in flight in each actor at once (for stages that wait on a server).
@@ -153,12 +154,10 @@ def drive_ray(name: str, items: list[Any], work: Callable[[Any], tuple[str, str 
             pass
 
     def give_up(item: Any, reason: str) -> None:
-        ws, stage = getattr(work, "ws", None), getattr(work, "stage", None)
-        if isinstance(ws, Workspace):
-            if stage is not None:
-                ws.remove_record(name, item)
-            ws.record_failure(name, item, reason)
-        tally(FAILED, reason)
+        ws = getattr(work, "ws", None)
+        if isinstance(ws, Workspace):  # a finished record from an earlier run stays
+            ws.record_failure(name, item, reason, kind=UNEXPECTED)
+        tally(Outcome(FAILED, reason, UNEXPECTED))
 
     try:
         if started_here and not _fits_somewhere(ray, cpus_per_worker, gpus_per_worker):
@@ -208,7 +207,7 @@ def drive_ray(name: str, items: list[Any], work: Callable[[Any], tuple[str, str 
                 continue
             number, item = running.pop(ref)
             try:
-                status, reason = ray.get(ref)
+                outcome = ray.get(ref)
             except UserError as exc:  # misuse raised inside a worker (Ray's error is also a UserError)
                 raise UserError(_first_line(exc)) from None
             except RayActorError as exc:
@@ -223,7 +222,7 @@ def drive_ray(name: str, items: list[Any], work: Callable[[Any], tuple[str, str 
                     queue.append(item)
                 bury(number)
                 continue
-            tally(status, reason)
+            tally(outcome)
             if number not in dead:
                 free.append(number)
         if starting:
@@ -239,6 +238,21 @@ def drive_ray(name: str, items: list[Any], work: Callable[[Any], tuple[str, str 
             ray.shutdown()
         report.seconds = time.perf_counter() - start
     return report
+
+
+@dataclass(frozen=True)
+class RayExecutor:
+    """--executor ray: `workers` actors, each holding the stage (and its model) once."""
+
+    workers: int = 1
+    address: str | None = None
+    cpus_per_worker: float = 1.0
+    gpus_per_worker: float = 0.0
+
+    def map(self, name: str, items: list[Any], work: Callable[[Any], Outcome], *, threads: int = 1,
+            progress: bool = True) -> StageReport:
+        return drive_ray(name, items, work, workers=self.workers, cpus_per_worker=self.cpus_per_worker,
+                         gpus_per_worker=self.gpus_per_worker, address=self.address, progress=progress)
 
 
 def _first_line(exc: BaseException) -> str:

@@ -1,31 +1,38 @@
-"""The stage contract and the runner that every per-object stage shares.
+"""The stage contract and the one way an item is run.
 
 A stage is a small picklable object with a `name`, the `upstream` stage whose record it
-consumes, a `config()` dict, and `process(ws, object_id) -> record` — a pure per-object
-function that writes its own files (atomically) and returns the record. The runner does
-the rest: skipping finished objects, redoing stale ones (the upstream record changed),
-recording failures with their reason, progress, parallel workers and the stage report.
-The same `process` runs under other executors (a process pool here, Ray later).
+consumes, a `config()` dict (everything that can change its result, and nothing that
+cannot: no workers, time-outs or progress) and `process(ws, object_id) -> record` — a
+per-object function that writes its own files (atomically) and returns the record. It
+may define `preflight()` (checked once in the driver before any object, e.g. that a
+server answers) and `summary(ws)` (workspace-wide figures for the report).
+
+`run_item` runs one item of any stage (ingest, the per-object stages, rasterize): it
+calls the work, classifies a failure (bad input, outside service, bug), records it and
+writes the record. `ObjectWork` decides per object: finished with these settings on these
+inputs (skip), blocked upstream (wait), or to (re)do. The driver never builds a model;
+each executor's workers build their own on first use.
 """
 from __future__ import annotations
 
-import collections
 import logging
 import time
 import traceback
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Protocol
 
-from tqdm import tqdm
-
 from physlabel import __version__
-from physlabel.errors import ItemError, UserError, storage_error
+from physlabel.errors import UserError, storage_error
+from physlabel.identity import fingerprint
+from physlabel.stages.executors import make_executor
+from physlabel.stages.report import (DONE, FAILED, ITEM, PARTIAL, SKIPPED, TRANSIENT, WAITING, Outcome, StageReport,
+                                     describe_exception, failure_kind)
 from physlabel.workspace import Workspace
 
 log = logging.getLogger(__name__)
 
-DONE, SKIPPED, FAILED, WAITING = "done", "skipped", "failed", "waiting"
+__all__ = ["DONE", "FAILED", "PARTIAL", "SKIPPED", "WAITING", "Outcome", "Stage", "StageReport", "ObjectWork",
+           "config_fingerprint", "describe_exception", "run_item", "run_stage"]
 
 
 class Stage(Protocol):
@@ -37,108 +44,76 @@ class Stage(Protocol):
     def process(self, ws: Workspace, object_id: str) -> dict[str, Any]: ...
 
 
-@dataclass
-class StageReport:
-    stage: str
-    counts: collections.Counter = field(default_factory=collections.Counter)
-    reasons: collections.Counter = field(default_factory=collections.Counter)
-    seconds: float = 0.0
-
-    def summary(self) -> str:
-        c = self.counts
-        text = (f"{self.stage}: {c[DONE]} done, {c[SKIPPED]} already finished, {c[FAILED]} failed"
-                + (f", {c[WAITING]} waiting for upstream" if c[WAITING] else "")
-                + f" ({self.seconds:.1f} s)")
-        if self.reasons:
-            top = "; ".join(f"{n}x {r}" for r, n in self.reasons.most_common(3))
-            text += f"\n  failures: {top}"
-        return text
-
-    def as_dict(self) -> dict[str, Any]:
-        return {"stage": self.stage, "counts": dict(self.counts), "seconds": round(self.seconds, 3),
-                "failure_reasons": dict(self.reasons.most_common(20))}
-
-
-def describe_exception(exc: BaseException) -> str:
-    """One-line reason for a record; unexpected errors keep their type for bug reports."""
-    if isinstance(exc, ItemError):
-        return str(exc)
-    if isinstance(exc, OSError) and exc.strerror:
-        return f"{exc.strerror}: {exc.filename}" if exc.filename else exc.strerror
-    return f"unexpected {type(exc).__name__}: {exc}".splitlines()[0][:300]
-
-
-def make_tally(report: StageReport, bar: tqdm) -> Callable[[str, str | None], None]:
-    """Count one item's outcome into the report and the progress bar (shared by executors)."""
-    def tally(status: str, reason: str | None) -> None:
-        report.counts[status] += 1
-        if reason and status == FAILED:
-            report.reasons[reason] += 1
-        bar.update(1)
-        bar.set_postfix(done=report.counts[DONE], failed=report.counts[FAILED], refresh=False)
-    return tally
-
-
-def drive(name: str, items: list[Any], work: Callable[[Any], tuple[str, str | None]], *,
-          workers: int = 1, threads: int = 1, progress: bool = True) -> StageReport:
-    """Run `work(item) -> (status, reason)` over items: sequentially, in a process pool
-    (`workers`, CPU-bound stages) or in a thread pool (`threads`, stages waiting on a server)."""
-    report = StageReport(stage=name)
-    start = time.perf_counter()
-    bar = tqdm(total=len(items), desc=name, unit="obj", disable=not progress, dynamic_ncols=True)
-    tally = make_tally(report, bar)
+def run_item(ws: Workspace, stage: str, object_id: str, produce: Callable[[], Any],
+             record: Callable[[Any], dict[str, Any]] | None = None) -> tuple[Outcome, Any]:
+    """Run `produce()` for one item. A failure is recorded (with its kind) and returned; a
+    misuse (UserError) or a workspace that cannot take writes stops the whole run. With
+    `record`, the record it builds from the result is written last, replacing the previous
+    one only now that it is complete (so a failed redo keeps the finished result). A record
+    may carry `incomplete` (why): it is kept and counted, and the next run redoes it."""
     try:
-        if (workers <= 1 and threads <= 1) or len(items) <= 1:
-            for item in items:
-                tally(*work(item))
-        else:
-            pool_type = ProcessPoolExecutor if workers > 1 else ThreadPoolExecutor
-            with pool_type(max_workers=max(workers, threads)) as pool:
-                futures = [pool.submit(work, item) for item in items]
-                for future in as_completed(futures):
-                    tally(*future.result())
-    finally:
-        bar.close()
-        report.seconds = time.perf_counter() - start
-    return report
+        value = produce()
+    except UserError:
+        raise
+    except Exception as exc:  # one bad item never stops the run; a full disk does
+        if (fatal := storage_error(exc)) is not None:
+            raise fatal from None
+        reason, kind = describe_exception(exc), failure_kind(exc)
+        if kind != ITEM:
+            log.debug("%s failed on %s:\n%s", stage, object_id, traceback.format_exc())
+        ws.record_failure(stage, object_id, reason, kind=kind)
+        return Outcome(FAILED, reason, kind), None
+    if record is None:
+        ws.clear_failure(stage, object_id)
+        return Outcome(DONE), value
+    rec = record(value)
+    try:
+        ws.write_record(stage, object_id, rec)
+        if rec.get("incomplete"):
+            ws.record_failure(stage, object_id, rec["incomplete"], kind=TRANSIENT)
+    except OSError as exc:
+        raise (storage_error(exc) or exc) from None
+    if rec.get("incomplete"):
+        return Outcome(PARTIAL, rec["incomplete"], TRANSIENT), value
+    return Outcome(DONE), value
+
+
+def config_fingerprint(ws: Workspace, config: dict[str, Any]) -> str:
+    """The stage's settings plus the workspace's material table (names, values, vocabulary)."""
+    return fingerprint({"config": config, "materials": ws.materials_fingerprint})
 
 
 @dataclass(frozen=True)
-class _ObjectWork:
-    """Picklable per-object job: decides skip / stale / run, and records the outcome."""
+class ObjectWork:
+    """Picklable per-object job: skip what is finished with these settings on these inputs,
+    wait for a blocked upstream, otherwise (re)do it."""
 
     ws: Workspace
     stage: Any
     force: bool
+    config: dict[str, Any]
+    config_fp: str
 
-    def __call__(self, object_id: str) -> tuple[str, str | None]:
+    @classmethod
+    def for_stage(cls, ws: Workspace, stage: Stage, force: bool = False) -> "ObjectWork":
+        config = stage.config()
+        return cls(ws, stage, force, config, config_fingerprint(ws, config))
+
+    def __call__(self, object_id: str) -> Outcome:
         ws, stage = self.ws, self.stage
         upstream_fp = ws.record_fingerprint(stage.upstream, object_id)
-        if upstream_fp is None:
-            return WAITING, None
+        if upstream_fp is None or ws.stale_link(stage.upstream, object_id) is not None:
+            return Outcome(WAITING)
         current = ws.read_record(stage.name, object_id)
-        if current is not None and not self.force and current.get("upstream") == upstream_fp:
-            return SKIPPED, None
-        try:
-            record = stage.process(ws, object_id)
-        except UserError:
-            raise  # misuse (e.g. a model folder that does not exist) stops the run with its message
-        except Exception as exc:  # one bad object never stops the run; a full disk does
-            if (fatal := storage_error(exc)) is not None:
-                raise fatal from None
-            reason = describe_exception(exc)
-            if not isinstance(exc, ItemError):
-                log.debug("%s failed on %s:\n%s", stage.name, object_id, traceback.format_exc())
-            ws.remove_record(stage.name, object_id)
-            ws.record_failure(stage.name, object_id, reason)
-            return FAILED, reason
-        record = {"stage": stage.name, "version": __version__, "upstream": upstream_fp,
-                  "config": stage.config(), **record}
-        try:
-            ws.write_record(stage.name, object_id, record)
-        except OSError as exc:
-            raise (storage_error(exc) or exc) from None
-        return DONE, None
+        if (current is not None and not self.force and current.get("upstream") == upstream_fp
+                and current.get("config_fingerprint") == self.config_fp and not current.get("incomplete")):
+            return Outcome(SKIPPED)
+        outcome, _ = run_item(ws, stage.name, object_id, lambda: stage.process(ws, object_id), self._record(upstream_fp))
+        return outcome
+
+    def _record(self, upstream_fp: str) -> Callable[[dict[str, Any]], dict[str, Any]]:
+        return lambda produced: {"stage": self.stage.name, "version": __version__, "upstream": upstream_fp,
+                                 "config": self.config, "config_fingerprint": self.config_fp, **produced}
 
 
 def run_stage(ws: Workspace, stage: Stage, *, object_ids: Iterable[str] | None = None,
@@ -146,19 +121,17 @@ def run_stage(ws: Workspace, stage: Stage, *, object_ids: Iterable[str] | None =
               ray_address: str | None = None, cpus_per_worker: float = 1.0, gpus_per_worker: float = 0.0) -> StageReport:
     """Run one per-object stage over the workspace (all ingested objects by default), locally
     (sequentially, `workers` processes, or threads for server-bound stages) or on Ray."""
-    ids = list(object_ids) if object_ids is not None else ws.object_ids()
-    work = _ObjectWork(ws, stage, force)
-    if executor == "ray":
-        from physlabel.stages.ray_executor import drive_ray
-
-        report = drive_ray(stage.name, ids, work, workers=workers, cpus_per_worker=cpus_per_worker,
-                           gpus_per_worker=gpus_per_worker, address=ray_address, progress=progress)
-    else:
-        # object_threads may build the backend (a VLM client): only ever on the local path
-        threads = getattr(stage, "object_threads", 1) if workers <= 1 else 1
-        report = drive(stage.name, ids, work, workers=workers, threads=threads, progress=progress)
-    # A stage may add workspace-wide figures (e.g. the query stage: calls, latency, tokens).
-    extra = stage.summary(ws) if hasattr(stage, "summary") else {}
-    ws.write_report(stage.name, {**report.as_dict(), **extra, "config": stage.config(), "version": __version__,
-                                 "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    with ws.lock():
+        ids = list(object_ids) if object_ids is not None else ws.object_ids()
+        if hasattr(stage, "preflight"):
+            stage.preflight()  # e.g. the server answers and serves the model: one line if not
+        work = ObjectWork.for_stage(ws, stage, force)
+        runner = make_executor(executor, workers=workers, ray_address=ray_address, cpus_per_worker=cpus_per_worker,
+                               gpus_per_worker=gpus_per_worker)
+        report = runner.map(stage.name, ids, work, threads=getattr(stage, "object_threads", 1), progress=progress)
+        # A stage may add workspace-wide figures (e.g. the query stage: calls, latency, tokens).
+        extra = stage.summary(ws) if hasattr(stage, "summary") else {}
+        ws.write_report(stage.name, {**report.as_dict(), **extra, "config": work.config,
+                                     "config_fingerprint": work.config_fp, "version": __version__,
+                                     "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     return report

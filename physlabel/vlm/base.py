@@ -6,6 +6,7 @@ measuring what refinement buys — its records say "mock": true).
 """
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -36,6 +37,11 @@ class Completion:
     mock: bool = False
 
 
+# Call failures that say nothing about the item (the server was down, slow or overloaded):
+# the object fails as transient and the next run asks again.
+TRANSIENT_KINDS = frozenset({"connection", "connection_refused", "timeout", "http_5xx", "http_429", "bad_response"})
+
+
 class VLMError(Exception):
     """A call that failed for good (after its retries). `kind` names the failure class."""
 
@@ -55,15 +61,39 @@ class VLMBackend(Protocol):
     def complete(self, request: VLMRequest) -> Completion: ...
 
 
-def build_backend(name: str, **options: Any) -> VLMBackend:
-    """Build a backend by name; heavy dependencies are imported only here."""
+def backend_class(name: str) -> type:
+    """The class of a backend by name; its module imports nothing heavy at import time."""
     if name == "mock":
         from physlabel.vlm.mock import MockBackend
-        return MockBackend(**options)
+        return MockBackend
     if name == "http":
         from physlabel.vlm.http import HttpBackend
-        return HttpBackend(**options)
+        return HttpBackend
     if name == "local":
         from physlabel.vlm.local import LocalBackend
-        return LocalBackend(**options)
+        return LocalBackend
     raise UserError(f"unknown VLM backend {name!r} (choose from {', '.join(BACKENDS)})")
+
+
+def build_backend(name: str, **options: Any) -> VLMBackend:
+    """Build a backend by name; heavy dependencies (a model) are loaded only here."""
+    return backend_class(name)(**options)
+
+
+def backend_identity(name: str, options: dict[str, Any]) -> dict[str, Any]:
+    """What determines a backend's answers, worked out from its options without building it
+    (so a driver never loads a model to describe one): backend, model (with a hash of the
+    weights for a local folder) and the generation settings each class lists in
+    `identity_options`. Concurrency, time-outs, retries and rates are left out."""
+    from physlabel.identity import model_identity
+
+    cls = backend_class(name)
+    signature = inspect.signature(cls.__init__).parameters
+    value = lambda key: options[key] if key in options else signature[key].default
+    params = {key: value(key) for key in cls.identity_options}
+    params.update(getattr(cls, "identity_constants", {}))
+    model = value("model") if "model" in signature and value("model") is not inspect.Parameter.empty else None
+    ident = {"backend": name, "model": model, "params": params}
+    if getattr(cls, "weights_are_local", False):
+        ident.update(model_identity(model))
+    return ident

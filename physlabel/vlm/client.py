@@ -1,6 +1,7 @@
 """Cached, validated, concurrent calls to a backend: what the query and refine stages use."""
 from __future__ import annotations
 
+import json
 import time
 import threading
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -30,8 +31,11 @@ class VLMClient:
     """One backend + the workspace cache + a bounded pool shared by all objects in flight."""
 
     def __init__(self, backend: VLMBackend, cache: CallCache | None, *, prompt_version: str,
-                 answer_retries: int = 1):
+                 answer_retries: int = 1, identity: dict | None = None):
         self.backend = backend
+        # The model identity the stage records (base.backend_identity): the same key in the
+        # cache, so another model saved into the same folder never reuses these answers.
+        self.identity = identity or {"backend": backend.name, "model": backend.model, "params": backend.params()}
         self.cache = cache
         self.prompt_version = prompt_version
         self.answer_retries = answer_retries
@@ -40,12 +44,13 @@ class VLMClient:
         self._inflight: dict[str, Future] = {}  # key -> the first caller's result
 
     def key(self, request: VLMRequest) -> str:
-        params = self.backend.params()
+        params: dict = {}
         extras = getattr(self.backend, "cache_extras", None)
         if extras is not None:  # inputs beyond image and prompt that determine this backend's answer
-            params = {**params, "extras": extras(request)}
+            params = {"extras": extras(request)}
         return cache_key(images=request.images, prompt=request.prompt, prompt_version=self.prompt_version,
-                         backend=self.backend.name, model=self.backend.model, params=params)
+                         backend=self.backend.name, model=json.dumps(self.identity, sort_keys=True, default=str),
+                         params=params)
 
     def ask(self, request: VLMRequest, is_valid: Callable[[str], bool] = lambda _: True) -> CallResult:
         """One call, from the cache when it was made before; an identical call already in

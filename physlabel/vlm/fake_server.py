@@ -30,7 +30,8 @@ def default_answer(body: dict[str, Any]) -> str:
 class FakeVLMServer:
     def __init__(self, *, answer_fn: Callable[[dict[str, Any]], str] = default_answer, delay_s: float = 0.0,
                  faults: Callable[[int], str | None] | None = None, slow_s: float = 0.5, hang_s: float = 3.0,
-                 retry_after: str = "1", log_path: str | None = None):
+                 retry_after: str = "1", log_path: str | None = None, models: tuple[str, ...] = ("m",)):
+        self.models = models  # what GET /v1/models and /api/tags list (the client's preflight)
         self.answer_fn, self.delay_s, self.faults = answer_fn, delay_s, faults or (lambda i: None)
         self.slow_s, self.hang_s, self.retry_after = slow_s, hang_s, retry_after
         self.requests: list[dict[str, Any]] = []
@@ -51,6 +52,15 @@ class FakeVLMServer:
                 # Headers and body go out in two writes: without TCP_NODELAY, Nagle's algorithm
                 # and the client's delayed ACK add ~40 ms to every keep-alive response.
                 self.request.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+            def do_GET(self):  # the model list; not counted among the requests, no faults
+                if self.path.startswith("/api/tags"):
+                    body = {"models": [{"name": m, "model": m} for m in server.models]}
+                elif self.path.startswith("/v1/models"):
+                    body = {"object": "list", "data": [{"id": m, "object": "model"} for m in server.models]}
+                else:
+                    return self._send(404, b'{"error": "not found"}')
+                self._send(200, json.dumps(body).encode())
 
             def do_POST(self):
                 try:
@@ -139,8 +149,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("--delay", type=float, default=0.0, help="seconds before every answer")
     ap.add_argument("--log", default=None, help="append a hash of every request body to this file")
+    ap.add_argument("--model", action="append", default=None, help="a model name it serves (repeatable; default m)")
     args = ap.parse_args()
-    server = FakeVLMServer(delay_s=args.delay, log_path=args.log)
+    server = FakeVLMServer(delay_s=args.delay, log_path=args.log, models=tuple(args.model or ["m"]))
     print(server.url, flush=True)
     server._httpd.serve_forever()
 

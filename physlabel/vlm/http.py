@@ -23,14 +23,17 @@ from typing import Any
 
 import json
 import urllib3
-from urllib3.exceptions import HTTPError as TransportError, TimeoutError as TransportTimeout
+from urllib3.exceptions import HTTPError as TransportError, NewConnectionError, TimeoutError as TransportTimeout
 
-from physlabel.errors import UserError
+from physlabel.errors import ServiceUnavailable, UserError
 from physlabel.vlm.base import Completion, VLMError, VLMRequest
 
 log = logging.getLogger(__name__)
 DIALECTS = ("openai", "vllm", "llamacpp", "llama-cpp-python", "ollama")
 DEFAULT_KEY_ENV = "PHYSLABEL_API_KEY"
+# Calls in a row that found no server at all: past this the stage stops with one line
+# instead of failing every remaining object one by one.
+MAX_CONSECUTIVE_REFUSALS = 20
 
 
 class RateLimiter:
@@ -67,6 +70,7 @@ def retry_after_seconds(value: str | None) -> float | None:
 
 class HttpBackend:
     name = "http"
+    identity_options = ("dialect", "temperature", "max_tokens")  # base.backend_identity
 
     def __init__(self, *, url: str, model: str, dialect: str = "openai", api_key_env: str = DEFAULT_KEY_ENV,
                  concurrency: int = 8, connect_timeout: float = 10.0, read_timeout: float = 120.0,
@@ -89,9 +93,50 @@ class HttpBackend:
         self._limiter = RateLimiter(rps)
         self._http: urllib3.PoolManager | None = None
         self._http_lock = threading.Lock()
+        self._refusals = 0  # consecutive calls that ended refused (no server listening)
 
     def params(self) -> dict[str, Any]:
         return {"dialect": self.dialect, "temperature": self.temperature, "max_tokens": self.max_tokens}
+
+    def check_server(self) -> None:
+        """Before the first call: the server answers and serves the named model (one line,
+        ServiceUnavailable, if not). llama.cpp servers answer with whatever model they
+        loaded whatever the request names, so for them only the answer is checked."""
+        url = f"{self.base_url}/api/tags" if self.dialect == "ollama" else f"{self.base_url}/v1/models"
+        where = f"the model server at {self.base_url}"
+        try:
+            resp = self._pool().request("GET", url, headers=self._headers(), timeout=urllib3.Timeout(
+                connect=self.timeout[0], read=min(self.timeout[1], 30.0)))
+        except NewConnectionError:
+            raise ServiceUnavailable(f"{where} refuses connections (is it running? check --url)") from None
+        except TransportTimeout:
+            raise ServiceUnavailable(f"{where} did not answer within {min(self.timeout[1], 30.0):g} s") from None
+        except TransportError as exc:
+            raise ServiceUnavailable(f"cannot reach {where} ({type(exc).__name__})") from None
+        if resp.status in (401, 403):
+            raise ServiceUnavailable(f"{where} refused the API key (HTTP {resp.status}); set ${self.api_key_env}")
+        if resp.status != 200:
+            raise ServiceUnavailable(f"{where} answered HTTP {resp.status} to {url}")
+        try:
+            body = json.loads(resp.data)
+            entries = body["models"] if self.dialect == "ollama" else body["data"]
+            served = [str(m.get("name") or m.get("model") or m.get("id")) for m in entries]
+        except (ValueError, KeyError, TypeError, AttributeError):
+            raise ServiceUnavailable(f"{where} is not an OpenAI-compatible server ({url} gave no model list)") from None
+        if self.dialect in ("llamacpp", "llama-cpp-python") or self.model in served:
+            return
+        if self.dialect == "ollama" and f"{self.model}:latest" in served:
+            return
+        shown = ", ".join(served[:8]) + (", ..." if len(served) > 8 else "") if served else "none"
+        raise ServiceUnavailable(f"{where} does not serve model {self.model!r} (it serves: {shown}); check --model")
+
+    def _count_refusal(self, refused: bool) -> None:
+        with self._http_lock:
+            self._refusals = self._refusals + 1 if refused else 0
+            stop = self._refusals >= MAX_CONSECUTIVE_REFUSALS
+        if stop:
+            raise ServiceUnavailable(f"the model server at {self.base_url} refused {MAX_CONSECUTIVE_REFUSALS} calls "
+                                     "in a row (it stopped?); finished objects are kept, rerun when it is back")
 
     def __getstate__(self):  # connections and locks are rebuilt in the receiving process
         state = dict(self.__dict__)
@@ -182,10 +227,13 @@ class HttpBackend:
                     except (ValueError, KeyError, IndexError, TypeError) as exc:
                         last_kind, last_msg = "bad_response", f"unusable response body ({type(exc).__name__})"
                     else:
+                        self._count_refusal(False)
                         return Completion(text=text, usage=usage, latency_s=time.perf_counter() - start, attempts=attempt)
+            except NewConnectionError:  # before TimeoutError: urllib3 2 makes it a ConnectTimeoutError
+                last_kind, last_msg = "connection_refused", "connection refused (no server listening)"
             except TransportTimeout:
                 last_kind, last_msg = "timeout", f"no answer within {self.timeout[1]:g} s"
-            except TransportError as exc:  # refused, reset, truncated body
+            except TransportError as exc:  # reset, truncated body
                 last_kind, last_msg = "connection", f"connection failed ({type(exc).__name__})"
             if attempt > self.max_retries:
                 break
@@ -193,6 +241,7 @@ class HttpBackend:
                 wait = random.uniform(0, min(self.backoff_max, self.backoff_base * 2 ** (attempt - 1)))
             log.debug("retrying after %s (attempt %d, waiting %.2f s)", last_kind, attempt, wait)
             time.sleep(min(wait, self.backoff_max))
+        self._count_refusal(last_kind == "connection_refused")
         raise VLMError(last_kind, f"{last_msg}; gave up after {self.max_retries + 1} attempts", self.max_retries + 1)
 
 

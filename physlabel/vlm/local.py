@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from physlabel.errors import UserError
+from physlabel.fsutil import model_folder_kind
 from physlabel.vlm.base import Completion, VLMError, VLMRequest
 
 HINT = ("pass --model with a local folder of a Qwen2.5-VL / Qwen3-VL model (transformers save_pretrained "
@@ -77,8 +78,27 @@ def _resolve_source(model: str) -> str:
     return model  # a hub id: must already be in the local cache
 
 
+def _check_kind(source: str) -> None:
+    """A local folder must hold a model that AutoModelForImageTextToText loads (transformers
+    is imported by now); another kind gets one line naming both, not a loading error."""
+    if not Path(source).is_dir():
+        return
+    kind = model_folder_kind(source)
+    try:
+        from transformers.models.auto.modeling_auto import MODEL_FOR_IMAGE_TEXT_TO_TEXT_MAPPING_NAMES as loadable
+    except ImportError:
+        return
+    if kind is not None and kind.split()[0] not in loadable:
+        raise UserError(f"model folder {source} holds a {kind} model; the local backend needs an image-text-to-text "
+                        "model such as Qwen2.5-VL (qwen2_5_vl, Qwen2_5_VLForConditionalGeneration) or Qwen3-VL "
+                        f"(qwen3_vl); {HINT}")
+
+
 class LocalBackend:
     name = "local"
+    identity_options = ("dtype", "shore_bins", "max_new_tokens")  # base.backend_identity
+    identity_constants = {"scoring": SCORING}
+    weights_are_local = True  # the identity carries a hash of the model folder
 
     def __init__(self, *, model: str, device: str | None = None, dtype: str = "auto",
                  shore_bins: int | Sequence[Sequence[int]] = 20, batch_size: int = 16,
@@ -102,6 +122,7 @@ class LocalBackend:
             raise UserError(f"the local backend needs torch, torchvision and transformers >= 4.57 "
                             f"(pip install 'physlabel[hf]'): {exc}") from None
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
+        _check_kind(source)
         self._torch = torch
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         torch_dtype: Any = "auto" if dtype == "auto" else getattr(torch, dtype)

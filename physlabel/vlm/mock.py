@@ -32,6 +32,7 @@ LOOKALIKES = {
 
 class MockBackend:
     name = "mock"
+    identity_options = ("noise", "refine_noise", "seed", "low_confidence_rate")  # base.backend_identity
 
     def __init__(self, *, table: MaterialTable | None = None, noise: float = 0.0, refine_noise: float = 0.05,
                  low_confidence_rate: float = 0.03, seed: int = 0, model: str = "mock-vlm"):

@@ -1,0 +1,66 @@
+"""Where the items of a stage run: this machine (in order, in processes or in threads) or
+a Ray cluster. Both take `work(item) -> Outcome` and return the same StageReport, so the
+stages never know which one ran them."""
+from __future__ import annotations
+
+import time
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
+
+from tqdm import tqdm
+
+from physlabel.stages.report import Outcome, StageReport, make_tally
+
+Work = Callable[[Any], Outcome]
+
+
+class Executor(Protocol):
+    workers: int
+
+    def map(self, name: str, items: list[Any], work: Work, *, threads: int = 1,
+            progress: bool = True) -> StageReport: ...
+
+
+@dataclass(frozen=True)
+class LocalExecutor:
+    """Sequential, `workers` processes (CPU-bound stages) or `threads` threads (stages that
+    wait on a server; only when workers is 1)."""
+
+    workers: int = 1
+
+    def map(self, name: str, items: list[Any], work: Work, *, threads: int = 1, progress: bool = True) -> StageReport:
+        report = StageReport(stage=name)
+        start = time.perf_counter()
+        bar = tqdm(total=len(items), desc=name, unit="obj", disable=not progress, dynamic_ncols=True)
+        tally = make_tally(report, bar)
+        threads = threads if self.workers <= 1 else 1
+        try:
+            if (self.workers <= 1 and threads <= 1) or len(items) <= 1:
+                for item in items:
+                    tally(work(item))
+            else:
+                pool_type = ProcessPoolExecutor if self.workers > 1 else ThreadPoolExecutor
+                with pool_type(max_workers=max(self.workers, threads)) as pool:
+                    futures = [pool.submit(work, item) for item in items]
+                    try:
+                        for future in as_completed(futures):
+                            tally(future.result())
+                    except BaseException:  # a stop (misuse, full disk): do not start the rest
+                        for future in futures:
+                            future.cancel()
+                        raise
+        finally:
+            bar.close()
+            report.seconds = time.perf_counter() - start
+        return report
+
+
+def make_executor(executor: str = "local", *, workers: int = 1, ray_address: str | None = None,
+                  cpus_per_worker: float = 1.0, gpus_per_worker: float = 0.0) -> Executor:
+    if executor == "ray":
+        from physlabel.stages.ray_executor import RayExecutor  # Ray is optional: imported only here
+
+        return RayExecutor(workers=workers, address=ray_address, cpus_per_worker=cpus_per_worker,
+                           gpus_per_worker=gpus_per_worker)
+    return LocalExecutor(workers=workers)

@@ -1,0 +1,323 @@
+"""State that means what it says: config-aware resume, failures that stay failures, one
+writer per workspace, one pipeline configuration (docs/workspace.md)."""
+import functools
+import json
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+import factories as f
+from physlabel.errors import ServiceUnavailable, UserError
+from physlabel.ingest import ingest
+from physlabel.query.stage import QueryStage
+from physlabel.refine.stage import RefineStage
+from physlabel.stages.rasterize import rasterize
+from physlabel.stages.runner import run_stage
+from physlabel.status import workspace_status
+from physlabel.vlm.fake_server import FakeVLMServer
+from physlabel.vlm.http import MAX_CONSECUTIVE_REFUSALS, HttpBackend
+from physlabel.workspace import Workspace
+
+ROOT = Path(__file__).resolve().parents[1]
+DEAD_URL = "http://127.0.0.1:1"  # nothing listens on port 1
+LOW_CONFIDENCE = json.dumps({"material": "wood", "shore_scale": "D", "shore_min": 50, "shore_max": 60, "confidence": 0.1})
+
+
+def _ws(tmp_path, n=2, views=2, segmented=True) -> Workspace:
+    for i in range(n):
+        f.folder_object(tmp_path / "src", f"obj{i:02d}", views=views)
+    ingest(tmp_path / "src", tmp_path / "ws", progress=False)
+    ws = Workspace.open(tmp_path / "ws")
+    if segmented:
+        for o in ws.object_ids():
+            f.segment_record(ws, o)
+    return ws
+
+
+def _stages(ws):
+    return workspace_status(ws)["stages"]
+
+
+# --- failures stay failures ------------------------------------------------------------
+
+def test_query_against_a_dead_server_is_one_line_nonzero_and_marks_nothing_finished(tmp_path, cli_run):
+    ws = _ws(tmp_path)
+    result = cli_run("query", ws.root, "--backend", "http", "--url", DEAD_URL, "--model", "m", "-q", ok=False)
+    assert result.exit_code == 2
+    assert "refuses connections" in result.output and "Traceback" not in result.output
+    assert not any(ws.has_record("query", o) for o in ws.object_ids())
+    # the server is back: the rerun makes the calls (nothing was marked finished)
+    with FakeVLMServer() as server:
+        cli_run("query", ws.root, "--backend", "http", "--url", server.url, "--model", "m", "-q")
+        assert server.requests  # asked now (identical panels of the two objects are asked once)
+    assert all(ws.has_record("query", o) for o in ws.object_ids())
+
+
+def test_server_that_does_not_serve_the_model_is_named(tmp_path, cli_run):
+    ws = _ws(tmp_path, n=1)
+    with FakeVLMServer(models=("other-model",)) as server:
+        result = cli_run("query", ws.root, "--backend", "http", "--url", server.url, "--model", "m", "-q", ok=False)
+        assert server.requests == []  # no call before the check
+    assert result.exit_code == 2 and "does not serve model 'm' (it serves: other-model)" in result.output
+
+
+def test_calls_that_fail_after_the_preflight_fail_the_object_and_exit_nonzero(tmp_path, cli_run):
+    ws = _ws(tmp_path, n=2)
+    with FakeVLMServer(faults=lambda i: "500") as server:
+        result = cli_run("query", ws.root, "--backend", "http", "--url", server.url, "--model", "m",
+                         "--max-retries", "0", "-q", ok=False)
+    assert result.exit_code == 1 and "0 done" in result.output and "2 failed" in result.output
+    assert not any(ws.has_record("query", o) for o in ws.object_ids())
+    st = _stages(ws)["query"]
+    assert st["failed"] == 2 and st["failure_kinds"] == {"transient": 2}
+
+
+def test_refused_connections_are_named_and_stop_the_stage_after_a_run_of_them():
+    backend = HttpBackend(url=DEAD_URL, model="m", max_retries=0)
+    from physlabel.vlm.base import VLMError, VLMRequest
+
+    request = VLMRequest(images=[b"x"], prompt="p", schema={}, task="query")
+    for _ in range(MAX_CONSECUTIVE_REFUSALS - 1):
+        with pytest.raises(VLMError) as err:
+            backend.complete(request)
+        assert err.value.kind == "connection_refused"  # not "timeout" (urllib3 2 subclasses it)
+    with pytest.raises(ServiceUnavailable, match=f"refused {MAX_CONSECUTIVE_REFUSALS} calls in a row"):
+        backend.complete(request)
+
+
+def test_run_does_not_rasterize_objects_without_a_usable_label(tmp_path, cli_run):
+    ws = _ws(tmp_path, n=1, segmented=False)
+    with FakeVLMServer(answer_fn=lambda body: LOW_CONFIDENCE) as server:
+        cli_run("run", ws.root, "--backend", "http", "--url", server.url, "--model", "m", "-q")
+    st = _stages(ws)["rasterize"]
+    assert st["done"] == 0 and st["failed"] == 1
+    assert "no usable label" in st["failures"]["obj00"]
+    assert not list((ws.root / "shards" / "data").glob("*.parquet")) or all(
+        "obj00" not in p.read_bytes().decode("latin-1") for p in (ws.root / "shards" / "data").glob("*.parquet"))
+
+
+def test_an_unexpected_error_in_refine_fails_that_object_and_is_never_papered_over(tmp_path, monkeypatch):
+    ws = _ws(tmp_path, n=2)
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    real = RefineStage.process
+
+    def flaky(self, ws_, object_id):
+        if object_id == "obj01":
+            raise SystemError("AST constructor recursion depth mismatch")
+        return real(self, ws_, object_id)
+
+    monkeypatch.setattr(RefineStage, "process", flaky)
+    report = run_stage(ws, RefineStage(backend="mock"), progress=False)
+    assert report.counts["done"] == 1 and report.exit_code == 1
+    assert ws.failure_records("refine")["obj01"]["kind"] == "unexpected"
+    report = rasterize(ws, progress=False)
+    # obj01 is not written with its raw labels as if refine had been skipped
+    assert report.counts["done"] == 1
+    blocked = _stages(ws)["rasterize"]["details"]["blocked"]
+    assert "refine failed (unexpected SystemError" in blocked["obj01"]
+
+
+# --- config-aware resume and staleness ----------------------------------------------------
+
+def test_rerun_with_other_settings_redoes_and_identical_calls_come_from_the_cache(tmp_path):
+    ws = _ws(tmp_path, n=2)
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    same = run_stage(ws, QueryStage(backend="mock"), progress=False)
+    assert same.counts["skipped"] == 2
+    other = run_stage(ws, QueryStage(backend="mock", min_confidence=0.9), progress=False)
+    assert other.counts["done"] == 2  # redone, not skipped without a word
+    assert ws.read_report("query")["calls_made"] == 0  # the cache answered every identical call
+    assert {r["config"]["min_confidence"] for _, r in ws.iter_records("query")} == {0.9}
+    noisy = run_stage(ws, QueryStage(backend="mock", backend_options={"noise": 0.5}), progress=False)
+    assert noisy.counts["done"] == 2 and ws.read_report("query")["calls_made"] > 0  # another model: new calls
+
+
+def test_settings_that_cannot_change_a_result_are_not_part_of_it(tmp_path):
+    ws = _ws(tmp_path, n=1)
+    with FakeVLMServer() as server:
+        run_stage(ws, QueryStage(backend="http", backend_options={"url": server.url, "model": "m"}), progress=False)
+        again = run_stage(ws, QueryStage(backend="http", backend_options={
+            "url": server.url, "model": "m", "concurrency": 3, "read_timeout": 7.0, "max_retries": 1, "rps": 50.0}),
+            progress=False)
+    assert again.counts["skipped"] == 1
+
+
+def test_a_new_segmentation_makes_everything_downstream_stale(tmp_path, cli_run):
+    ws = _ws(tmp_path, n=2, segmented=False)
+    cli_run("run", ws.root, "-q")
+    assert all(_stages(ws)[s]["done"] == 2 for s in ("segment", "query", "refine", "rasterize"))
+    cli_run("segment", ws.root, "--superpixels", "64", "-q")  # other settings: redone without --force
+    st = _stages(ws)
+    assert st["segment"]["done"] == 2
+    for stage in ("query", "refine"):
+        assert st[stage]["stale"] == 2 and st[stage]["done"] == 0
+        assert set(st[stage]["details"]["stale"].values()) == {"segment changed since"}
+    assert st["rasterize"]["stale"] == 2 and st["rasterize"]["done"] == 0
+    text = cli_run("status", ws.root).output
+    assert "stale obj00: segment changed since" in text
+    cli_run("run", ws.root, "-q")
+    assert all(_stages(ws)[s]["done"] == 2 for s in ("segment", "query", "refine", "rasterize"))
+
+
+def test_status_names_the_settings_that_changed(tmp_path):
+    ws = _ws(tmp_path, n=2)
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    run_stage(ws, QueryStage(backend="mock", min_confidence=0.8), object_ids=["obj00"], progress=False)
+    details = _stages(ws)["query"]["details"]["stale"]
+    assert list(details) == ["obj01"] and "min_confidence 0.5 -> 0.8" in details["obj01"]
+
+
+def test_model_identity_follows_the_weights_not_the_folder_name(tmp_path, monkeypatch):
+    from physlabel import identity
+
+    monkeypatch.setenv("PHYSLABEL_CACHE_DIR", str(tmp_path / "cache"))
+    model = tmp_path / "model"
+    model.mkdir()
+    (model / "config.json").write_text('{"model_type": "qwen2_5_vl"}')
+    (model / "model.safetensors").write_bytes(b"weights-1" * 1000)
+    first = identity.model_identity(str(model))
+    hashed = []
+    real = identity.file_hash
+
+    def counting(path, memo):
+        before = len(memo)
+        out = real(path, memo)
+        if len(memo) != before:
+            hashed.append(path.name)
+        return out
+
+    monkeypatch.setattr(identity, "file_hash", counting)
+    assert identity.model_identity(str(model)) == first and hashed == []  # remembered by size and mtime
+    (model / "model.safetensors").write_bytes(b"weights-2" * 1001)  # another model saved in the same folder
+    second = identity.model_identity(str(model))
+    assert hashed == ["model.safetensors"] and second["weights"] != first["weights"]
+
+
+def test_cache_keys_carry_the_model_identity():
+    from physlabel.vlm.base import VLMRequest
+    from physlabel.vlm.client import VLMClient
+    from physlabel.vlm.mock import MockBackend
+
+    request = VLMRequest(images=[b"img"], prompt="p", schema={}, task="query")
+    a = VLMClient(MockBackend(), None, prompt_version="query_v1", identity={"model": "x", "weights": "1"})
+    b = VLMClient(MockBackend(), None, prompt_version="query_v1", identity={"model": "x", "weights": "2"})
+    assert a.key(request) != b.key(request)
+
+
+def test_the_driver_never_builds_a_local_model(tmp_path, monkeypatch):
+    from physlabel.vlm import local
+
+    model = tmp_path / "vlm"
+    model.mkdir()
+    (model / "config.json").write_text("{}")
+    real_init = local.LocalBackend.__init__
+
+    @functools.wraps(real_init)  # keeps the signature the identity is read from
+    def refuse(self, **kw):
+        pytest.fail("model loaded in the driver")
+
+    monkeypatch.setattr(local.LocalBackend, "__init__", refuse)
+    stage = QueryStage(backend="local", backend_options={"model": str(model)})
+    config = stage.config()
+    assert config["backend"] == "local" and config["weights"] and stage._client is None
+
+
+# --- one writer, clean temporaries, --force keeps what it cannot replace --------------------
+
+HOLDER = textwrap.dedent("""
+    import sys
+    from physlabel.lock import WorkspaceLock
+    with WorkspaceLock(sys.argv[1], "physlabel run holder-test"):
+        print("locked", flush=True)
+        sys.stdin.readline()
+""")
+
+
+def test_a_second_writer_gets_one_line_and_a_killed_holder_never_blocks(tmp_path, cli_run):
+    ws = _ws(tmp_path, n=1)
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(ws.root)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        result = cli_run("query", ws.root, "-q", ok=False)
+        assert result.exit_code == 2
+        assert f"in use by pid {holder.pid}" in result.output and "holder-test" in result.output
+        assert len([ln for ln in result.output.splitlines() if ln.startswith("physlabel: error")]) == 1
+        assert f"pid {holder.pid}" in cli_run("status", ws.root).output  # status reads, never waits
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+    cli_run("query", ws.root, "-q")  # the kernel dropped the dead holder's lock
+    assert ws.has_record("query", "obj00")
+
+
+def test_the_lock_holder_removes_temporaries_of_killed_runs(tmp_path):
+    ws = _ws(tmp_path, n=1)
+    left = [ws.object_dir("obj00") / ".query.json.abc123.tmp", ws.root / "shards" / "data" / ".train-0.parquet.x.tmp"]
+    for path in left:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("partial")
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    assert not any(p.exists() for p in left)
+
+
+def test_force_keeps_the_finished_record_when_the_redo_fails(tmp_path, monkeypatch):
+    ws = _ws(tmp_path, n=1)
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    before = ws.read_record("query", "obj00")
+    monkeypatch.setattr(QueryStage, "process", lambda self, ws_, o: (_ for _ in ()).throw(
+        __import__("sqlite3").DatabaseError("file is not a database")))
+    report = run_stage(ws, QueryStage(backend="mock"), force=True, progress=False)
+    assert report.counts["failed"] == 1
+    assert ws.read_record("query", "obj00") == before  # 100 labels are not gone
+    assert "(the earlier result is kept)" in _stages(ws)["query"]["failures"]["obj00"]
+
+
+# --- one pipeline configuration ------------------------------------------------------------
+
+def test_run_takes_every_stage_option_from_the_shipped_example_and_flags_win(tmp_path, cli_run):
+    ws = _ws(tmp_path, n=2, segmented=False)
+    example = ROOT / "docs" / "pipeline.example.toml"
+    cli_run("run", ws.root, "--config", example, "--backend", "mock", "--segment-superpixels", "64",
+            "--rasterize-shard-size", "2", "-q")
+    pipeline = ws.read_pipeline()
+    assert pipeline["config_file"] == str(example)
+    st = pipeline["stages"]
+    assert st["query"]["backend"] == st["refine"]["backend"] == "mock"  # the flag won over the file's http
+    assert st["query"]["concurrency"] == 32 and st["refine"]["tile_size"] == 320  # from the file
+    assert st["segment"]["superpixels"] == 64 and st["rasterize"]["shard_size"] == 2
+    assert ws.read_record("segment", "obj00")["config"]["classical"]["superpixels"] == 64
+    assert _stages(ws)["rasterize"]["done"] == 2
+    assert "pipeline configuration" in cli_run("status", ws.root).output
+
+
+@pytest.mark.parametrize("text,needle", [
+    ("[query]\nmin_conf = 0.5\n", "[query] has no option 'min_conf'"),
+    ("[segment]\nmax_parts = 0\n", "[segment]: Invalid value for '--max-parts'"),
+    ("[run]\nworkers = 0\n", "Invalid value for '--workers'"),
+    ("[nope]\nx = 1\n", "unknown section [nope]"),
+    ("[query\n", "is not valid TOML"),
+])
+def test_bad_pipeline_files_are_one_line_before_any_stage_runs(tmp_path, cli_run, text, needle):
+    ws = _ws(tmp_path, n=1, segmented=False)
+    config = tmp_path / "pipeline.toml"
+    config.write_text(text)
+    result = cli_run("run", ws.root, "--config", config, "-q", ok=False)
+    assert result.exit_code == 2 and needle in result.output
+    assert len(result.output.strip().splitlines()) == 1
+    assert not ws.has_record("segment", "obj00")
+
+
+@pytest.mark.parametrize("args", [
+    ["segment", "--max-parts", "0"], ["query", "--concurrency", "0"], ["query", "--read-timeout", "0"],
+    ["query", "--min-confidence", "1.5"], ["rasterize", "--shard-size", "0"], ["run", "--workers", "0"],
+    ["run", "--query-panel-size", "8"],
+])
+def test_numeric_options_are_range_checked(tmp_path, cli_run, args):
+    ws = _ws(tmp_path, n=1, segmented=False)
+    result = cli_run(args[0], ws.root, *args[1:], ok=False)
+    assert result.exit_code == 2 and "Invalid value" in result.output and "Traceback" not in result.output
