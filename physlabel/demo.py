@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import base64
 import html
+import itertools
 import json
 import logging
 import time
@@ -84,14 +85,17 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(), *, echo: Callable[
     predictor = Predictor(run, device="cpu")
     split = "test" if any((ws_path / "shards" / "data").glob("test-*.parquet")) else "validation"
     metrics = step("eval", lambda: evaluate_shards(predictor, ws_path, split, progress=progress))
-    held_out = [o for o in ws.object_ids() if ws.object_record(o)["split"] == split][: cfg.predict_views]
-    images = [ws.object_file(o, ws.object_record(o)["views"][0]["image"]) for o in held_out]
+    held_out = [o for o in ws.object_ids() if ws.object_record(o)["split"] == split]
+    # first views of the held-out objects, then their second views, ... (a few objects still fill the page)
+    by_object = [[ws.object_file(o, v["image"]) for v in ws.object_record(o)["views"]] for o in held_out]
+    images = [v for turn in itertools.zip_longest(*by_object) for v in turn if v is not None][: cfg.predict_views]
     predictions = step("predict", lambda: predict_images(images, run, pred_dir, device="cpu", progress=progress))
     report = out / "report.html"
     atomic_write_text(report, _html(ws, run, scores, metrics, markdown_table({"dense": metrics}), predictions,
                                     timings, cfg))
+    shown = [{k: p[k] for k in ("image", "out", "error", "mass_kg", "warnings") if k in p} for p in predictions]
     atomic_write_text(out / "report.json", json.dumps({"config": vars(cfg), "seconds": timings, "score": scores,
-                                                       "eval": metrics}, indent=2, default=str))
+                                                       "eval": metrics, "predictions": shown}, indent=2, default=str))
     echo(f"demo: total {sum(timings.values()):.0f} s")
     return report
 
@@ -153,11 +157,14 @@ def _html(ws, run: Path, scores: dict, metrics: dict, table: str, predictions: l
     parts.append(f"<h2>Metrics on the {html.escape(metrics['split'])} split</h2>{_md_to_html(table)}"
                  f"<p>{html.escape(metrics['aggregation']['pixels'])}; objects: {html.escape(metrics['aggregation']['objects_mean'])}.</p>")
     parts.append("<h2>Predictions on held-out views</h2>")
-    for p in predictions:
+    for p in predictions:  # each in its own output folder (predict.output_names), so each panel is its own
+        name = html.escape(f"{Path(p['image']).parent.parent.name}, view {Path(p['image']).stem}")
         if "error" in p:
+            parts.append(f"<p>{name}: not predicted ({html.escape(p['error'])})</p>")
             continue
-        parts.append(f"<p>{html.escape(Path(p['image']).parent.parent.name)}: mass {p['mass_kg']:.3g} kg, "
-                     f"best contact {_fmt(p['grasp']['min_grip_force_n'])} N</p>{_img(Path(p['out']) / 'panel.png', 1400)}")
+        flags = "".join(f"<br><span style='color:#c00'>{html.escape(w)}</span>" for w in p["warnings"])
+        parts.append(f"<p>{name}: mass {p['mass_kg']:.3g} kg, best contact {_fmt(p['grasp']['min_grip_force_n'])} N"
+                     f"{flags}</p>{_img(Path(p['out']) / 'panel.png', 1400)}")
     style = ("body{font-family:sans-serif;max-width:1450px;margin:auto;padding:1em}table{border-collapse:collapse}"
              "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}img{display:block;margin:4px 0}")
     return f"<!doctype html><html><head><meta charset='utf-8'><title>physlabel demo</title><style>{style}</style></head><body>{''.join(parts)}</body></html>"

@@ -5,6 +5,10 @@ foreground pixel of the split, pooled ("pixels"), and as the mean of per-object 
 ("objects", VoMP's aggregation); mass per object from the mean of its views' predictions.
 Sparse (`--points`): measurements at pixel positions of images, NeRF2Physics style.
 
+Preprocessing is the predictor's (`crop` by default, as training): only labelled pixels
+the model sees are scored. `mass_table` lays the mass result out as the PhysVGGT report's
+Table "Mass estimation on ABO-500", beside the rows published there.
+
 Points file (CSV with a header; paths relative to the file):
     image,x,y,property,value,scale
     mug.png,120,88,friction,0.42,
@@ -21,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from physlabel import holdout
 from physlabel.errors import ItemError, UserError
 from physlabel.fsutil import safe_join
 from physlabel.imageio import load_image
@@ -42,19 +47,28 @@ def evaluate_shards(predictor: Predictor, shards_dir: str | Path, split: str = "
     per_object: dict[str, dict[str, MetricAccumulator]] = collections.defaultdict(lambda: {k: MetricAccumulator() for k in MAP_NAMES})
     masses: dict[str, list[float]] = collections.defaultdict(list)
     true_mass: dict[str, float] = {}
-    views = 0
+    views = clamped = 0
+    failed: list[dict[str, str]] = []
     batch: list[dict[str, Any]] = []
 
     def flush():
-        nonlocal views
-        decoded = [decode_row(r) for r in batch]
-        preds = predictor.predict([d["image"] for d in decoded], [d["mask"] for d in decoded])
-        for row, d, p in zip(batch, decoded, preds):
-            valid = d["valid"]
+        nonlocal views, clamped
+        rows, decoded = [], []
+        for row in batch:  # a row whose image or labels cannot be decoded fails alone
+            try:
+                decoded.append(decode_row(row))
+                rows.append(row)
+            except Exception as exc:
+                failed.append({"object_id": str(row.get("object_id")), "view": str(row.get("view")),
+                               "reason": f"cannot decode the row ({exc})"})
+        preds = predictor.predict([d["image"] for d in decoded], [d["mask"] for d in decoded]) if decoded else []
+        for row, d, p in zip(rows, decoded, preds):
+            valid = d["valid"] & p.mask  # labelled pixels the model saw (inside the crop)
             for k in MAP_NAMES:
                 pixels[k].add(p.maps[k][valid], d[k][valid])
                 per_object[row["object_id"]][k].add(p.maps[k][valid], d[k][valid])
             masses[row["object_id"]].append(p.mass_kg)
+            clamped += bool(p.out_of_range.get("mass", {}).get("clamped"))
             if row.get("mass_kg"):
                 true_mass[row["object_id"]] = row["mass_kg"]
             views += 1
@@ -80,9 +94,14 @@ def evaluate_shards(predictor: Predictor, shards_dir: str | Path, split: str = "
     for obj, preds in masses.items():
         if obj in true_mass:
             mass.add([float(np.mean(preds))], [true_mass[obj]])
-    return {"split": split, "views": views, "objects": len(masses),
+    held = holdout.items_in_shards(files)
+    evaluated = {holdout.item_id(o) for o in masses}
+    return {"split": split, "views": views, "objects": len(masses), "failed": failed,
             "pixels": {k: a.result() for k, a in pixels.items()}, "objects_mean": object_means,
-            "mass": mass.result(),
+            "mass": mass.result(), "mass_clamped_views": clamped,
+            "preprocess": {"mode": predictor.preprocess, "scored": "labelled foreground pixels the model sees"
+                           + (" (inside the centre square crop)" if predictor.preprocess == "crop" else "")},
+            "abo500_test": bool(held) and evaluated == held,
             "aggregation": {"pixels": "plain mean over all valid foreground pixels of the split",
                             "objects_mean": "mean over objects of per-object pixel means",
                             "mass": "per object: mean of its views' predicted masses, then mean over objects"},
@@ -137,9 +156,53 @@ def evaluate_points(predictor: Predictor, points_file: str | Path) -> dict[str, 
             if not (0 <= p["x"] < w and 0 <= p["y"] < h):
                 skipped.append({"line": p["line"], "reason": f"({p['x']}, {p['y']}) lies outside the {w}x{h} image"})
                 continue
+            if not pred.mask[p["y"], p["x"]]:
+                skipped.append({"line": p["line"], "reason": f"({p['x']}, {p['y']}) lies outside the centre crop the "
+                                                             "model sees (--preprocess pad predicts the whole image)"})
+                continue
             acc[p["property"]].add([pred.maps[p["property"]][p["y"], p["x"]]], [p["value"]])
     return {"points": len(points), "skipped": skipped, **{k: a.result() for k, a in acc.items()},
             "aggregation": "plain mean over measured points; shore on the 0-200 axis"}
+
+
+# The PhysVGGT technical report (Paul et al.), Table "Mass estimation on ABO-500" (100 test
+# objects), as published: method, ADE (kg), ALDE, MnRE, paradigm.
+# Its baselines are quoted there from the VoMP protocol and the respective papers; rows
+# marked * the report took from existing work for reference.
+REPORT_MASS_ROWS = [
+    ("NeRF2Physics", 12.73, 0.736, 0.564, "per-scene NeRF + VLM"),
+    ("PUGS", 9.46, 0.661, 0.576, "per-scene 3DGS"),
+    ("Phys4DGen*", 9.96, 0.664, 0.566, "3DGS + MLLM"),
+    ("VoMP", 8.43, 0.631, 0.576, "feed-forward"),
+    ("PGVME", 8.32, 0.998, None, "feed-forward"),
+    ("AURA", 8.33, 0.582, 0.634, "feed-forward + VLM"),
+    ("PhysGS*", 8.25, 0.999, 0.474, "per-scene 3DGS + VLM"),
+    ("GaussianProperty", 5.96, 0.744, 0.559, "3DGS + MLLM"),
+    ("PhysVGGT (report)", 4.73, 0.574, 0.655, "feed-forward"),
+]
+REPORT_MASS_SOURCE = ("Paul et al., PhysVGGT: Feed-Forward Dense Physical Property Estimation from A Single Image "
+                      "(technical report), Table 'Mass estimation on ABO-500' (100 test objects)")
+
+
+def mass_table(dense: dict[str, Any], name: str = "this model") -> str:
+    """The mass result in the report's layout, with the report's published rows above it."""
+    m = dense["mass"]
+    fmt = lambda v, d: "-" if v is None else f"{v:.{d}f}"
+    where = ("the ABO-500 test split" if dense.get("abo500_test") else
+             f"the {dense['split']} split of these shards, NOT the ABO-500 test split: the published rows are not comparable")
+    lines = [f"Mass ({m['n']} objects; published rows: ABO-500 test, 100 objects; this model: {where})", "",
+             "| Method | ADE (kg) ↓ | ALDE ↓ | MnRE ↑ | Paradigm |", "|---|---|---|---|---|"]
+    lines += [f"| {r[0]} | {fmt(r[1], 2)} | {fmt(r[2], 3)} | {fmt(r[3], 3)} | {r[4]} |" for r in REPORT_MASS_ROWS]
+    lines.append(f"| **{name}** | {fmt(m['ADE'], 2)} | {fmt(m['ALDE'], 3)} | {fmt(m['MnRE'], 3)} | feed-forward |")
+    lines += ["", f"Published rows: {REPORT_MASS_SOURCE}."]
+    return "\n".join(lines) + "\n"
+
+
+def mass_table_json(dense: dict[str, Any]) -> dict[str, Any]:
+    return {"source": REPORT_MASS_SOURCE, "abo500_test": dense.get("abo500_test", False),
+            "published": [dict(zip(("method", "ADE_kg", "ALDE", "MnRE", "paradigm"), r)) for r in REPORT_MASS_ROWS],
+            "this_model": {"ADE_kg": dense["mass"]["ADE"], "ALDE": dense["mass"]["ALDE"], "MnRE": dense["mass"]["MnRE"],
+                           "objects": dense["mass"]["n"]}}
 
 
 def markdown_table(report: dict[str, Any]) -> str:

@@ -1,17 +1,23 @@
 """`physlabel predict`: dense physical maps, mass and a grasp-force map from single images.
 
-Any size and aspect: the image is padded to a square with its border colour (product
-photos have light, uniform backgrounds), resized to the model's input side, and the
-predicted maps are resized back and unpadded to the input's size. Foreground comes from
-the alpha channel when there is one, else it is estimated. Per image the output folder
-gets `maps.npz` (physical units), `panel.png`, and `summary.json` (mass, regions with the
-nearest material, the best contact region and its grip force).
+Any size and aspect. Preprocessing (`preprocess`): "crop" (default), as training does: the
+centre square of the image, resized to the model's input side; the maps cover that square
+and hold NaN outside it. "pad": the image padded to a square with its border colour, so the
+whole image is predicted. Foreground comes from the alpha channel when there is one, else it
+is estimated; an image whose estimate is empty fails with its reason. Predictions outside
+the ranges of the training split (stored in the checkpoint) are flagged, and the mass is
+clamped to its range. Per image the output folder gets `maps.npz` (physical units),
+`panel.png`, and `summary.json` (mass, regions with the nearest material, the best contact
+region and its grip force, preprocessing, flags).
 """
 from __future__ import annotations
 
+import json
 import logging
 import math
-from dataclasses import dataclass
+import os
+import re
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -30,11 +36,19 @@ MIN_REGION_SHARE = 0.02  # regions smaller than this share of the object are not
 MAP_NAMES = ("friction", "shore", "youngs_modulus", "density")
 
 
+PREPROCESS = ("crop", "pad")
+OUTSIDE = {"crop": "NaN: pixels outside the centre square crop are not seen by the model (as in training)",
+           "pad": "nothing: the whole image is predicted (padded to a square with its border colour)"}
+
+
 @dataclass
 class Prediction:
     maps: dict[str, np.ndarray]  # friction, shore (0-200 axis), youngs_modulus (Pa), density (kg/m^3): H x W
-    mask: np.ndarray  # foreground, H x W bool
-    mass_kg: float
+    mask: np.ndarray  # foreground the model saw (inside the crop), H x W bool
+    mass_kg: float  # clamped to the training range when one is known
+    preprocess: dict[str, Any] = field(default_factory=dict)  # mode, box [x0, y0, x1, y1] of the model's view, outside
+    mass_raw_kg: float | None = None  # the mass head's value before the clamp
+    out_of_range: dict[str, Any] = field(default_factory=dict)  # see check_ranges
 
     def grip_force(self) -> np.ndarray:
         """Minimum grip force F_n = m g / (2 mu) per pixel (N), for a two-finger pinch; NaN off the object."""
@@ -54,21 +68,104 @@ def pad_to_square(rgb: np.ndarray) -> tuple[np.ndarray, tuple[int, int, int, int
     return out, (top, left, h, w)
 
 
-class Predictor:
-    """A trained run loaded once; `predict` takes batches of RGB arrays."""
+def centre_square_box(h: int, w: int) -> tuple[int, int, int]:
+    """(top, left, side) of the centre square, the crop training takes (training.data.preprocess)."""
+    side = min(h, w)
+    return (h - side) // 2, (w - side) // 2, side
 
-    def __init__(self, run: str | Path, *, device: str = "auto", which: str = "best", weights: str | None = None):
+
+def model_input(rgb: np.ndarray, side: int, mode: str = "crop") -> tuple[np.ndarray, dict[str, Any]]:
+    """The side x side uint8 image the model sees, and where it lies in the input.
+
+    geometry: square (side of the square before resizing), offset (top, left) of the input
+    in that square (pad) or of that square in the input (crop)."""
+    if mode not in PREPROCESS:
+        raise UserError(f"preprocess must be one of {', '.join(PREPROCESS)}, not {mode!r}")
+    h, w = rgb.shape[:2]
+    if mode == "crop":
+        top, left, sq = centre_square_box(h, w)
+        square = rgb[top:top + sq, left:left + sq]
+        box = [left, top, left + sq, top + sq]
+    else:
+        square, (top, left, _, _) = pad_to_square(rgb)
+        sq, box = square.shape[0], [0, 0, w, h]
+    interp = cv2.INTER_AREA if sq > side else cv2.INTER_LINEAR  # as training resizes
+    return cv2.resize(np.ascontiguousarray(square), (side, side), interpolation=interp), \
+        {"mode": mode, "square": sq, "offset": (top, left), "box": box}
+
+
+def _to_input_frame(m: np.ndarray, geometry: dict[str, Any], h: int, w: int) -> np.ndarray:
+    """A side x side map back to the input's H x W (NaN where the model did not look)."""
+    sq, (top, left) = geometry["square"], geometry["offset"]
+    m = cv2.resize(m.astype(np.float32), (sq, sq), interpolation=cv2.INTER_LINEAR)
+    if geometry["mode"] == "pad":
+        return m[top:top + h, left:left + w]
+    full = np.full((h, w), np.nan, np.float32)
+    full[top:top + sq, left:left + sq] = m
+    return full
+
+
+def check_ranges(maps: dict[str, np.ndarray], mask: np.ndarray, mass_raw: float,
+                 ranges: dict[str, Any] | None) -> tuple[float, dict[str, Any], list[str]]:
+    """(mass clamped to the training range, out_of_range report, warning lines).
+
+    out_of_range: {"mass": {raw_kg, range_kg, clamped}, "maps": {name: {share, range}}}, the
+    share being the fraction of object pixels outside the training split's label range."""
+    if not ranges:
+        return mass_raw, {"checked": False}, ["the checkpoint stores no training ranges (trained before they were "
+                                              "recorded): predictions are not checked"]
+    report: dict[str, Any] = {"checked": True, "maps": {}}
+    warnings = []
+    mass, mass_range = mass_raw, ranges.get("mass_kg")
+    if mass_range:
+        lo, hi = mass_range
+        mass = min(max(mass_raw, lo), hi)
+        report["mass"] = {"raw_kg": mass_raw, "range_kg": [lo, hi], "clamped": mass != mass_raw}
+        if mass != mass_raw:
+            warnings.append(f"mass {mass_raw:.3g} kg lies outside the training range {lo:.3g}-{hi:.3g} kg: "
+                            f"clamped to {mass:.3g} kg")
+    else:
+        report["mass"] = {"raw_kg": mass_raw, "range_kg": None, "clamped": False}
+        warnings.append("the training split had no masses: the mass head is untrained")
+    for name in MAP_NAMES:
+        r = ranges.get(name)
+        values = maps[name][mask]
+        values = values[np.isfinite(values)]
+        if not r or not values.size:
+            continue
+        lo, hi = r
+        # float32 maps against float64 bounds: a relative tolerance keeps exact bounds inside
+        outside = (values < lo - 1e-4 * abs(lo)) | (values > hi + 1e-4 * abs(hi))
+        share = float(outside.mean())
+        report["maps"][name] = {"share": round(share, 6), "range": [lo, hi]}
+        if share > 0:
+            warnings.append(f"{name}: {share:.1%} of object pixels outside the training range {lo:.3g}-{hi:.3g}")
+    return mass, report, warnings
+
+
+class Predictor:
+    """A trained run loaded once; `predict` takes batches of RGB arrays.
+
+    preprocess: "crop" (default, as training) or "pad" (see the module docstring)."""
+
+    def __init__(self, run: str | Path, *, device: str = "auto", which: str = "best", weights: str | None = None,
+                 preprocess: str = "crop"):
         import torch
 
-        from physlabel.training.checkpoint import load_model
+        from physlabel.training.checkpoint import checkpoint_dir, load_model
 
         if not Path(run).is_dir():
             raise UserError(f"checkpoint folder {run} does not exist (train one with `physlabel train`)")
+        if preprocess not in PREPROCESS:
+            raise UserError(f"--preprocess must be one of {', '.join(PREPROCESS)}")
         self.torch = torch
+        self.preprocess = preprocess
         self.device = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
                                    "cpu" if device == "auto" else device)
         self.model, self.config, self.norm = load_model(run, self.device, which=which, weights=weights)
         self.side = int(self.config["train"]["crop"])
+        state = json.loads((checkpoint_dir(run, which) / "state.json").read_text())
+        self.train_ranges = state.get("train_ranges")
 
     def predict(self, rgbs: list[np.ndarray], masks: list[np.ndarray]) -> list[Prediction]:
         from physlabel.training.normalise import denormalise_maps
@@ -76,32 +173,43 @@ class Predictor:
         torch = self.torch
         batch, geometry = [], []
         for rgb in rgbs:
-            square, box = pad_to_square(rgb)
-            interp = cv2.INTER_AREA if square.shape[0] > self.side else cv2.INTER_LINEAR
-            batch.append(cv2.resize(square, (self.side, self.side), interpolation=interp))
-            geometry.append((square.shape[0], box))
+            x, geo = model_input(rgb, self.side, self.preprocess)
+            batch.append(x)
+            geometry.append(geo)
         x = torch.from_numpy(np.stack(batch).transpose(0, 3, 1, 2).copy()).float().div_(255.0).to(self.device)
         with torch.inference_mode():
             out = self.model(x)
         maps = {k: v.float().cpu().numpy() for k, v in denormalise_maps(out["maps"].float(), self.norm).items()}
         masses = torch.exp(out["log_mass"].float()).cpu().numpy()
         results = []
-        for i, (side, (top, left, h, w)) in enumerate(geometry):
-            full = {}
-            for name in MAP_NAMES:
-                m = cv2.resize(maps[name][i].astype(np.float32), (side, side), interpolation=cv2.INTER_LINEAR)
-                full[name] = np.where(masks[i], m[top:top + h, left:left + w], np.nan).astype(np.float32)
-            results.append(Prediction(maps=full, mask=masks[i], mass_kg=float(masses[i])))
+        for i, geo in enumerate(geometry):
+            h, w = rgbs[i].shape[:2]
+            seen = np.zeros((h, w), bool)
+            x0, y0, x1, y1 = geo["box"]
+            seen[y0:y1, x0:x1] = True
+            mask = masks[i] & seen
+            full = {name: np.where(mask, _to_input_frame(maps[name][i], geo, h, w), np.nan).astype(np.float32)
+                    for name in MAP_NAMES}
+            raw = float(masses[i])
+            mass, report, warnings = check_ranges(full, mask, raw, self.train_ranges)
+            report["warnings"] = warnings
+            results.append(Prediction(maps=full, mask=mask, mass_kg=mass, mass_raw_kg=raw, out_of_range=report,
+                                      preprocess={"mode": geo["mode"], "box": geo["box"], "input_side": self.side,
+                                                  "outside": OUTSIDE[geo["mode"]]}))
         return results
 
 
-def foreground_of(rgb: np.ndarray, alpha: np.ndarray | None) -> np.ndarray:
+def foreground_of(rgb: np.ndarray, alpha: np.ndarray | None) -> tuple[np.ndarray, str]:
+    """(object mask, "alpha" or "estimated"); ItemError when there is no object to predict."""
     if alpha is not None and (alpha > 0).any() and not (alpha > 0).all():
-        return alpha > 0
+        return alpha > 0, "alpha"
     from physlabel.segment.foreground import estimate_foreground
 
     fg = estimate_foreground(rgb)
-    return fg if fg.any() else np.ones(rgb.shape[:2], bool)
+    if not fg.any():
+        raise ItemError("no object found: the foreground estimate is empty (the image looks like background "
+                        "only; give an RGBA image whose alpha marks the object)")
+    return fg, "estimated"
 
 
 def nearest_material(values: dict[str, float], table: MaterialTable) -> tuple[str, float]:
@@ -143,7 +251,11 @@ def summarize(pred: Prediction, regions: np.ndarray, table: MaterialTable) -> di
                             **{k: round(v, 6) for k, v in values.items()}, "nearest_material": material,
                             "material_distance": round(distance, 4), "grip_force_n": round(float(np.nanmedian(force[sel])), 4)})
     best = min(out_regions, key=lambda r: r["grip_force_n"]) if out_regions else None
-    return {"mass_kg": round(pred.mass_kg, 6), "regions": out_regions,
+    return {"mass_kg": round(pred.mass_kg, 6),
+            "mass_raw_kg": None if pred.mass_raw_kg is None else round(pred.mass_raw_kg, 6),
+            "warnings": list(pred.out_of_range.get("warnings", [])),
+            "out_of_range": {k: v for k, v in pred.out_of_range.items() if k != "warnings"},
+            "preprocess": pred.preprocess, "regions": out_regions,
             "grasp": {"best_region": best["region"] if best else None,
                       "min_grip_force_n": best["grip_force_n"] if best else None,
                       "formula": "F_n = m g / (2 mu), two-finger pinch, g = 9.81 m/s^2"},
@@ -192,47 +304,99 @@ def render_panel(rgb: np.ndarray, pred: Prediction, regions: np.ndarray, summary
             cv2.putText(canvas, f"best contact: {summary['grasp']['min_grip_force_n']:.2f} N", (2, size[1] + 36),
                         font, 0.4, (200, 0, 0), 1, cv2.LINE_AA)
         tiles.append(canvas)
+    if pred.preprocess.get("mode") == "crop" and pred.preprocess["box"] != [0, 0, w, h]:
+        x0, y0, x1, y1 = (int(round(v * scale)) for v in pred.preprocess["box"])
+        cv2.rectangle(tiles[0], (x0, y0), (max(x0, x1 - 1), max(y0, y1 - 1)), (255, 0, 0), 1)
     height = max(t.shape[0] for t in tiles)
     padded = [np.vstack([t, np.full((height - t.shape[0], t.shape[1], 3), 255, np.uint8)]) for t in tiles]
     panel = np.hstack(padded)
     cv2.putText(panel, f"mass {pred.mass_kg:.3g} kg", (4, height - 6), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    # what the model saw, and every prediction outside the training ranges, in words
+    mode = pred.preprocess.get("mode")
+    notes = [((0, 0, 0), f"preprocess: {'centre crop (boxed; maps NaN outside it)' if mode == 'crop' else 'padded to a square'}")] \
+        if mode else []
+    notes += [((200, 0, 0), f"out of training range: {w_}") for w_ in summary.get("warnings", [])]
+    if notes:
+        strip = np.full((18 * len(notes) + 6, panel.shape[1], 3), 255, np.uint8)
+        for i, (colour, text) in enumerate(notes):
+            cv2.putText(strip, text, (4, 16 + 18 * i), font, 0.42, colour, 1, cv2.LINE_AA)
+        panel = np.vstack([panel, strip])
     return panel
 
 
+def output_names(paths: list[Path]) -> list[str]:
+    """One distinct folder name per input: the file stem, with as many parent folders as it
+    takes to tell it from the other inputs (a/000.png, b/000.png -> a-000, b-000); x.png
+    beside x.jpg keeps its extension (x-png), and what is still equal (one file given twice,
+    a-000.png beside a/000.png) gets a counter."""
+    def clean(text: str) -> str:
+        return re.sub(r"[^A-Za-z0-9._-]", "_", text).lstrip(".") or "_"
+
+    full = [Path(os.path.abspath(p)) for p in paths]
+    keys = [(*f.parent.parts[1:], f.stem) for f in full]
+    used: set[str] = set()
+    names = []
+    for i, key in enumerate(keys):
+        others = [k for j, k in enumerate(keys) if j != i]
+        n = 1
+        while n < len(key) and any(o != key and o[-n:] == key[-n:] for o in others):
+            n += 1
+        parts = list(key[-n:])
+        if full[i].suffix and any(o == key for o in others):
+            parts[-1] += "-" + full[i].suffix.lstrip(".")
+        name = base = "-".join(clean(x) for x in parts)
+        count = 1
+        while name in used:
+            count += 1
+            name = f"{base}-{count}"
+        used.add(name)
+        names.append(name)
+    return names
+
+
 def predict_images(paths: Iterable[str | Path], run: str | Path, out_dir: str | Path, *, batch_size: int = 8,
-                   device: str = "auto", table: MaterialTable | None = None, progress: bool = True) -> list[dict[str, Any]]:
-    """Predict every image; unreadable ones get an error entry and the others go on."""
+                   device: str = "auto", table: MaterialTable | None = None, progress: bool = True,
+                   preprocess: str = "crop") -> list[dict[str, Any]]:
+    """Predict every image, results in input order; an input that cannot be predicted (unreadable,
+    no object found, object outside the crop) gets an error entry and the others go on."""
     from tqdm import tqdm
 
-    predictor = Predictor(run, device=device)
+    predictor = Predictor(run, device=device, preprocess=preprocess)
     table = table or load_table()
     out_dir = Path(out_dir)
     paths = [Path(p) for p in paths]
-    results: list[dict[str, Any]] = []
+    names = output_names(paths)
+    results: list[dict[str, Any] | None] = [None] * len(paths)
     bar = tqdm(total=len(paths), desc="predict", unit="img", disable=not progress)
     for start in range(0, len(paths), batch_size):
-        chunk, rgbs, masks = [], [], []
-        for path in paths[start:start + batch_size]:
+        chunk, rgbs, masks, sources = [], [], [], []
+        for i in range(start, min(start + batch_size, len(paths))):
             try:
-                img = load_image(path)
+                img = load_image(paths[i])
+                fg, source = foreground_of(img.rgb, img.alpha)
+                if preprocess == "crop":
+                    top, left, side = centre_square_box(*fg.shape)
+                    if not fg[top:top + side, left:left + side].any():
+                        raise ItemError("the object lies outside the centre square crop; try --preprocess pad")
             except ItemError as exc:
-                results.append({"image": str(path), "error": str(exc)})
+                results[i] = {"image": str(paths[i]), "error": str(exc)}
                 bar.update(1)
                 continue
-            chunk.append(path)
+            chunk.append(i)
             rgbs.append(img.rgb)
-            masks.append(foreground_of(img.rgb, img.alpha))
+            masks.append(fg)
+            sources.append(source)
         if not chunk:
             continue
-        for path, rgb, pred in zip(chunk, rgbs, predictor.predict(rgbs, masks)):
-            results.append(_write_outputs(path, rgb, pred, out_dir, table))
+        for i, rgb, source, pred in zip(chunk, rgbs, sources, predictor.predict(rgbs, masks)):
+            results[i] = _write_outputs(paths[i], rgb, pred, out_dir / names[i], table, source)
             bar.update(1)
     bar.close()
-    return results
+    return [r for r in results if r is not None]
 
 
-def _write_outputs(path: Path, rgb: np.ndarray, pred: Prediction, out_dir: Path, table: MaterialTable) -> dict[str, Any]:
-    dest = out_dir / path.stem
+def _write_outputs(path: Path, rgb: np.ndarray, pred: Prediction, dest: Path, table: MaterialTable,
+                   foreground: str) -> dict[str, Any]:
     regions = regions_of(rgb, pred.mask)
     summary = summarize(pred, regions, table)
     with atomic_path(dest / "maps.npz") as tmp:
@@ -241,6 +405,6 @@ def _write_outputs(path: Path, rgb: np.ndarray, pred: Prediction, out_dir: Path,
     panel = render_panel(rgb, pred, regions, summary)
     ok, buf = cv2.imencode(".png", cv2.cvtColor(panel, cv2.COLOR_RGB2BGR))
     atomic_write_bytes(dest / "panel.png", buf.tobytes())
-    record = {"image": str(path), "out": str(dest), **summary}
+    record = {"image": str(path), "out": str(dest), "foreground": foreground, **summary}
     atomic_write_json(dest / "summary.json", record)
     return record

@@ -1,11 +1,15 @@
+import base64
 import json
+import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from physlabel.model.physvggt import CONFIGS
-from physlabel.predict import Predictor, pad_to_square, predict_images
+from physlabel.predict import Predictor, model_input, output_names, pad_to_square, predict_images
 from physlabel.training.config import TrainConfig
 from physlabel.training.loop import train
 from physlabel.training.synthetic import write_synthetic_shards
@@ -30,27 +34,47 @@ def test_pad_to_square_keeps_the_image():
     assert (square[top:top + h, left:left + w] == rgb).all()
 
 
+def _object_on_light(h, w, box, seed=0):
+    """A textured dark object on a light, uniform backdrop (no alpha): the estimator finds it."""
+    rng = np.random.default_rng(seed)
+    rgb = np.full((h, w, 3), 235, np.uint8)
+    y0, y1, x0, x1 = box
+    rgb[y0:y1, x0:x1] = rng.integers(40, 120, (y1 - y0, x1 - x0, 3), dtype=np.uint8)
+    return rgb
+
+
+def _write(path, rgb):
+    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR) if rgb.shape[2] == 3 else
+                cv2.cvtColor(rgb, cv2.COLOR_RGBA2BGRA))
+
+
 def test_predict_any_size_and_bad_files(run, tmp_path):
     rng = np.random.default_rng(0)
-    wide = rng.integers(0, 255, (60, 140, 3), dtype=np.uint8)
-    cv2.imwrite(str(tmp_path / "wide.png"), wide)
+    _write(tmp_path / "wide.png", _object_on_light(60, 140, (10, 50, 30, 110)))
     rgba = np.dstack([rng.integers(0, 255, (90, 70, 3), dtype=np.uint8), np.zeros((90, 70), np.uint8)])
     rgba[20:70, 10:60, 3] = 255
-    cv2.imwrite(str(tmp_path / "alpha.png"), rgba)
+    _write(tmp_path / "alpha.png", rgba)
+    _write(tmp_path / "blank.png", np.full((50, 50, 3), 240, np.uint8))
     (tmp_path / "broken.png").write_bytes(b"\x89PNG not really")
-    results = predict_images([tmp_path / "wide.png", tmp_path / "alpha.png", tmp_path / "broken.png"], run,
+    results = predict_images([tmp_path / n for n in ("wide.png", "alpha.png", "broken.png", "blank.png")], run,
                              tmp_path / "out", device="cpu", progress=False)
+    assert [r["image"].split("/")[-1] for r in results] == ["wide.png", "alpha.png", "broken.png", "blank.png"]
     by_name = {r["image"].split("/")[-1]: r for r in results}
     assert "error" in by_name["broken.png"]
+    assert "foreground estimate is empty" in by_name["blank.png"]["error"]  # never the whole image
+    assert not (tmp_path / "out" / "blank").exists()
     for name, shape in (("wide.png", (60, 140)), ("alpha.png", (90, 70))):
         r = by_name[name]
         maps = np.load(tmp_path / "out" / name[:-4] / "maps.npz")
         for key in ("friction", "shore", "youngs_modulus", "density", "grip_force"):
             assert maps[key].shape == shape
         assert (tmp_path / "out" / name[:-4] / "panel.png").is_file()
-        assert r["mass_kg"] > 0 and r["units"]["grip_force"] == "N"
+        assert r["mass_kg"] > 0 and r["units"]["grip_force"] == "N" and r["preprocess"]["mode"] == "crop"
+    assert by_name["wide.png"]["foreground"] == "estimated" and by_name["alpha.png"]["foreground"] == "alpha"
     alpha = np.load(tmp_path / "out" / "alpha" / "maps.npz")
-    assert alpha["mask"].sum() == 50 * 50 and np.isnan(alpha["friction"][0, 0])  # alpha is the foreground
+    # alpha is the foreground; the 70-wide centre crop of the 90-high image covers rows 10..80
+    assert alpha["mask"].sum() == 50 * 50 and np.isnan(alpha["friction"][0, 0])
+    assert by_name["alpha.png"]["preprocess"]["box"] == [0, 10, 70, 80]
     inside = alpha["mask"]
     mass = by_name["alpha.png"]["mass_kg"]
     force = alpha["grip_force"][inside]
@@ -60,19 +84,135 @@ def test_predict_any_size_and_bad_files(run, tmp_path):
         assert best["min_grip_force_n"] == min(x["grip_force_n"] for x in by_name["alpha.png"]["regions"])
 
 
+def test_crop_is_what_training_sees_and_pad_covers_everything(run):
+    from physlabel.training.data import preprocess
+    from physlabel.training.normalise import denormalise_maps
+
+    predictor = Predictor(run, device="cpu")
+    side = predictor.side
+    rgb = _object_on_light(50, 90, (5, 45, 10, 80), seed=3)
+    h, w = rgb.shape[:2]
+    labels = {k: np.ones((h, w), np.float32) for k in ("friction", "shore", "youngs_modulus", "density")}
+    sample = preprocess({"image": rgb, "mask": np.ones((h, w), bool), **labels}, crop=side,
+                        norm=predictor.norm, mass_kg=None)
+    x, geometry = model_input(rgb, side, "crop")
+    assert torch.equal(torch.from_numpy(x.transpose(2, 0, 1).copy()).float().div_(255.0), sample["image"])
+    assert geometry["box"] == [20, 0, 70, 50]
+    # The predicted maps inside the crop are the model's output on the training input, resized back.
+    with torch.inference_mode():
+        out = predictor.model(sample["image"][None])
+    expected = denormalise_maps(out["maps"].float(), predictor.norm)["friction"][0].numpy()
+    expected = cv2.resize(expected, (50, 50), interpolation=cv2.INTER_LINEAR)
+    fg = np.ones((h, w), bool)
+    crop = predictor.predict([rgb], [fg])[0]
+    assert np.allclose(crop.maps["friction"][:, 20:70], expected, rtol=1e-5)
+    assert np.isnan(crop.maps["friction"][:, :20]).all() and np.isnan(crop.maps["friction"][:, 70:]).all()
+    assert crop.mask.sum() == 50 * 50 and crop.mass_raw_kg == pytest.approx(float(torch.exp(out["log_mass"][0])), rel=1e-5)
+    pad = Predictor(run, device="cpu", preprocess="pad").predict([rgb], [fg])[0]
+    assert np.isfinite(pad.maps["friction"]).all() and pad.mask.all()
+    assert pad.preprocess["mode"] == "pad" and "NaN" in crop.preprocess["outside"]
+
+
+def test_training_ranges_are_stored_and_flag_predictions(run, tmp_path):
+    from physlabel.shards import decode_row, iter_rows, shard_files
+
+    state = json.loads(next((run / "checkpoints").glob("epoch-*/state.json")).read_text())
+    ranges = state["train_ranges"]
+    # the ranges are those of the training split's labels, found here independently
+    lo, hi = {}, {}
+    for row in iter_rows(shard_files(run.parent / "data", "train")):
+        maps = decode_row(row, with_image=False)
+        for k in ("friction", "density"):
+            v = maps[k][maps["valid"]]
+            lo[k], hi[k] = min(lo.get(k, np.inf), v.min()), max(hi.get(k, -np.inf), v.max())
+        lo["mass"], hi["mass"] = min(lo.get("mass", np.inf), row["mass_kg"]), max(hi.get("mass", -np.inf), row["mass_kg"])
+    for k in ("friction", "density"):
+        assert ranges[k] == pytest.approx([lo[k], hi[k]], rel=1e-6)
+    assert ranges["mass_kg"] == pytest.approx([lo["mass"], hi["mass"]])
+
+    rgb = _object_on_light(40, 40, (8, 32, 8, 32), seed=5)
+    fg = np.zeros((40, 40), bool)
+    fg[8:32, 8:32] = True
+    first = Predictor(run, device="cpu").predict([rgb], [fg])[0]
+    # A copy of the run whose training split had far heavier objects and higher friction
+    # than anything predicted here: the mass is clamped up and flagged, friction flagged.
+    other = tmp_path / "run"
+    shutil.copytree(run, other)
+    for path in (other / "checkpoints").glob("epoch-*/state.json"):
+        st = json.loads(path.read_text())
+        st["train_ranges"]["mass_kg"] = [first.mass_raw_kg * 10, first.mass_raw_kg * 20]
+        st["train_ranges"]["friction"] = [float(np.nanmax(first.maps["friction"])) + 0.05, 1.0]
+        path.write_text(json.dumps(st))
+    cv2.imwrite(str(tmp_path / "img.png"), cv2.cvtColor(np.dstack([rgb, fg * 255]).astype(np.uint8), cv2.COLOR_RGBA2BGRA))
+    r = predict_images([tmp_path / "img.png"], other, tmp_path / "out", device="cpu", progress=False)[0]
+    assert r["mass_kg"] == pytest.approx(first.mass_raw_kg * 10, rel=1e-5)
+    assert r["mass_raw_kg"] == pytest.approx(first.mass_raw_kg, rel=1e-5)
+    assert r["out_of_range"]["mass"]["clamped"] and r["out_of_range"]["maps"]["friction"]["share"] == 1.0
+    assert r["out_of_range"]["maps"]["density"]["share"] == 0.0
+    assert any(w.startswith("mass") and "clamped" in w for w in r["warnings"])
+    assert any(w.startswith("friction: 100.0%") for w in r["warnings"])
+    maps = np.load(tmp_path / "out" / "img" / "maps.npz")
+    assert np.allclose(maps["grip_force"][fg], r["mass_kg"] * 9.81 / (2 * maps["friction"][fg]), rtol=1e-4)
+    # the panel says it in red below the heatmaps; the unflagged run's panel has no such line
+    flagged = cv2.imread(str(tmp_path / "out" / "img" / "panel.png"))
+    plain_r = predict_images([tmp_path / "img.png"], run, tmp_path / "plain", device="cpu", progress=False)[0]
+    plain = cv2.imread(str(tmp_path / "plain" / "img" / "panel.png"))
+    assert plain_r["warnings"] == [] and flagged.shape[0] > plain.shape[0]
+    red = (flagged[plain.shape[0]:, :, 2] > 150) & (flagged[plain.shape[0]:, :, 1] < 60)
+    assert red.any()
+
+
+def test_same_named_inputs_get_their_own_folders(run, tmp_path, cli_run):
+    for folder, seed in (("a", 1), ("b", 2)):
+        (tmp_path / folder).mkdir()
+        _write(tmp_path / folder / "000.png", _object_on_light(40, 40, (8, 32, 8, 32), seed=seed))
+    out = cli_run("predict", tmp_path / "a" / "000.png", tmp_path / "b" / "000.png", "--checkpoint", run,
+                  "--out", tmp_path / "out", "--json", "-q").output
+    results = json.loads(out)
+    assert [Path(r["out"]).name for r in results] == ["a-000", "b-000"]
+    for r in results:
+        summary = json.loads((Path(r["out"]) / "summary.json").read_text())
+        assert summary["image"] == r["image"]
+    a, b = (np.load(Path(r["out"]) / "maps.npz")["friction"] for r in results)
+    assert not np.array_equal(a, b, equal_nan=True)  # two predictions, not one written twice
+    assert output_names([Path("x.png"), Path("x.jpg"), Path("x.png")]) == ["x-png", "x-jpg", "x-png-2"]
+    assert output_names([Path("p/q/000.png"), Path("r/q/000.png"), Path("s/000.png")]) == ["p-q-000", "r-q-000", "s-000"]
+
+
+def test_predict_exit_status_when_an_input_fails(run, tmp_path, cli_run):
+    _write(tmp_path / "good.png", _object_on_light(40, 40, (8, 32, 8, 32)))
+    (tmp_path / "notes.png").write_text("not an image")
+    result = cli_run("predict", tmp_path / "good.png", tmp_path / "notes.png", tmp_path / "missing.png",
+                     "--checkpoint", run, "--out", tmp_path / "out", "-q", ok=False)
+    assert result.exit_code == 1
+    assert "notes.png: error:" in result.output and "missing.png: error:" in result.output
+    assert "2 of 3 inputs failed" in result.output
+    assert (tmp_path / "out" / "good" / "summary.json").is_file()
+    ok = cli_run("predict", tmp_path / "good.png", "--checkpoint", run, "--out", tmp_path / "out2", "-q")
+    assert ok.exit_code == 0
+
+
 def test_eval_and_points(run, tmp_path, cli_run):
     data = run.parent / "data"
     out = json.loads(cli_run("eval", data, "--checkpoint", run, "--split", "validation", "--json", "-q").output)
     dense = out["dense"]
-    assert dense["views"] == 4 and dense["pixels"]["friction"]["n"] > 0
-    assert 0 < dense["pixels"]["friction"]["MnRE"] <= 1
+    assert dense["views"] == 4 and dense["pixels"]["friction"]["n"] > 0 and dense["failed"] == []
+    assert 0 < dense["pixels"]["friction"]["MnRE"] <= 1 and dense["preprocess"]["mode"] == "crop"
+    assert out["mass_table"]["this_model"]["MnRE"] == dense["mass"]["MnRE"] and not out["mass_table"]["abo500_test"]
+    text = cli_run("eval", data, "--checkpoint", run, "--split", "validation", "-q").output
+    assert "| NeRF2Physics | 12.73 | 0.736 | 0.564 | per-scene NeRF + VLM |" in text
+    assert "| PhysVGGT (report) | 4.73 | 0.574 | 0.655 | feed-forward |" in text
+    m = dense["mass"]
+    assert f"| {m['ADE']:.2f} | {m['ALDE']:.3f} | {m['MnRE']:.3f} | feed-forward |" in text
+    assert "NOT the ABO-500 test split" in text
     rng = np.random.default_rng(1)
     cv2.imwrite(str(tmp_path / "real.png"), rng.integers(0, 255, (40, 40, 3), dtype=np.uint8))
     (tmp_path / "points.csv").write_text("image,x,y,property,value,scale\nreal.png,10,10,friction,0.5,\n"
                                          "real.png,20,20,shore,40,D\nreal.png,99,99,shore,40,D\n")
-    out = json.loads(cli_run("eval", data, "--checkpoint", run, "--split", "validation", "--json", "-q",
-                             "--points", tmp_path / "points.csv").output)
-    pts = out["points"]
+    result = cli_run("eval", data, "--checkpoint", run, "--split", "validation", "--json", "-q",
+                     "--points", tmp_path / "points.csv", ok=False)
+    assert result.exit_code == 1 and "line 4: (99, 99) lies outside the 40x40 image" in result.output
+    pts = json.loads(result.stdout)["points"]
     assert pts["friction"]["n"] == 1 and pts["shore"]["n"] == 1 and len(pts["skipped"]) == 1
     predictor = Predictor(run, device="cpu")
     pred = predictor.predict([cv2.cvtColor(cv2.imread(str(tmp_path / "real.png")), cv2.COLOR_BGR2RGB)],
@@ -93,3 +233,11 @@ def test_demo_end_to_end(tmp_path, cli_run):
         assert needle in html, needle
     summary = json.loads((tmp_path / "demo" / "report.json").read_text())
     assert summary["score"]["materials"]["raw"]["parts"] > 0 and summary["eval"]["views"] > 0
+    # every prediction the report names is shown from its own folder (views share the name 000.png)
+    shown = summary["predictions"]
+    assert len(shown) >= 2 and all("error" not in p for p in shown)
+    assert len({p["out"] for p in shown}) == len({p["image"] for p in shown}) == len(shown)
+    for p in shown:
+        assert json.loads((Path(p["out"]) / "summary.json").read_text())["image"] == p["image"]
+        panel = base64.b64encode((Path(p["out"]) / "panel.png").read_bytes()).decode()
+        assert html.count(panel) == 1
