@@ -18,10 +18,13 @@ from physlabel.cli.common import force_option, print_report, quiet_option, worke
               help="Material table (TOML) replacing or extending the bundled one; stored in the workspace.")
 @click.option("--listings", type=click.Path(file_okay=False), default=None,
               help="ABO only: folder of abo-listings listings_*.json.gz for mass (default SRC/listings/metadata).")
+@click.option("--holdout", type=click.Path(exists=True), default=None,
+              help="An ABO-500 folder (or its splits.json): its test items (matched by ABO item id) go to the "
+                   "test split, never train or validation. An ABO-500 source holds its own test list out.")
 @force_option
 @workers_option
 @quiet_option
-def ingest(src, ws, layout, views, materials, listings, force, workers, quiet):
+def ingest(src, ws, layout, views, materials, listings, holdout, force, workers, quiet):
     """Build workspace WS from SRC (a generic folder, ABO renders or ABO-500 scenes).
 
     Images, masks, depth, cameras, mass, split and ground truth are copied into WS;
@@ -29,4 +32,4 @@ def ingest(src, ws, layout, views, materials, listings, force, workers, quiet):
     Rerunning skips objects already ingested.
     """
     print_report(ingest_source(src, ws, layout=layout, views=views, force=force, workers=workers,
-                               materials=materials, listings=listings, progress=not quiet))
+                               materials=materials, listings=listings, holdout=holdout, progress=not quiet))

@@ -3,18 +3,21 @@ from __future__ import annotations
 
 import click
 
+from physlabel.cli.common import quiet_option
+
 
 @click.command("synth")
 @click.argument("out", type=click.Path(file_okay=False))
-@click.option("--objects", default=24, show_default=True, type=int, help="Number of objects to write.")
-@click.option("--views", default=8, show_default=True, type=int, help="Calibrated views per object (1-999).")
-@click.option("--size", default=256, show_default=True, type=int, help="Image width and height in pixels.")
+@click.option("--objects", default=24, show_default=True, type=click.IntRange(1), help="Number of objects to write.")
+@click.option("--views", default=8, show_default=True, type=click.IntRange(1, 999), help="Calibrated views per object.")
+@click.option("--size", default=256, show_default=True, type=click.IntRange(32), help="Image width and height in pixels.")
 @click.option("--seed", default=0, show_default=True, type=int,
               help="Random seed; the same seed and options give byte-identical files.")
 @click.option("--background", default="plain", show_default=True, metavar="plain|gradient|clutter",
               help="Backdrop: near-uniform light, a light gradient, or a gradient with soft pale shapes.")
 @click.option("--preview", is_flag=True, help="Also write OUT/preview.png, a contact sheet of the first objects.")
-def synth(out: str, objects: int, views: int, size: int, seed: int, background: str, preview: bool) -> None:
+@quiet_option
+def synth(out: str, objects: int, views: int, size: int, seed: int, background: str, preview: bool, quiet: bool) -> None:
     """Write a synthetic object corpus with exact ground truth into OUT.
 
     Household objects (chairs, tables, stools, shelves, lamps, mugs, bottles, pots,
@@ -29,6 +32,6 @@ def synth(out: str, objects: int, views: int, size: int, seed: int, background: 
     from physlabel.synth import synthesize  # numpy-heavy import only when the command runs
 
     result = synthesize(out, objects=objects, views=views, size=size, seed=seed,
-                        background=background.lower(), preview=preview)
+                        background=background.lower(), preview=preview, progress=not quiet)
     click.echo(f"{result.out}: {result.written} objects written, {result.skipped} already finished"
                + (f"; contact sheet {result.preview}" if result.preview else ""))

@@ -116,8 +116,7 @@ def test_killed_rasterize_resumes_to_identical_shards(tmp_path):
            "--shard-size", "1", "-q"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     data = ws.root / "shards" / "data"
-    deadline = time.time() + 60
-    while time.time() < deadline and proc.poll() is None:
+    while proc.poll() is None:  # no wall-clock deadline: a loaded machine only takes longer
         if data.is_dir() and len(list(data.glob("*.parquet"))) >= 3:
             proc.send_signal(signal.SIGKILL)
             break

@@ -129,8 +129,7 @@ def test_run_killed_at_random_points_resumes_to_the_same_shards(tmp_path):
         kills = 0
         for stage, n in points:
             proc = subprocess.Popen(cmd(tmp_path / "ws"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            deadline = time.time() + 120
-            while proc.poll() is None and time.time() < deadline:
+            while proc.poll() is None:  # no wall-clock deadline: a loaded machine only takes longer
                 if len(list((tmp_path / "ws" / "objects").glob(f"*/{stage}.json"))) >= n:
                     proc.send_signal(signal.SIGKILL)
                     kills += 1

@@ -8,6 +8,7 @@ from typing import Any
 
 from physlabel import __version__
 from physlabel.errors import UserError, storage_error
+from physlabel.holdout import apply_to_records as apply_holdout, for_ingest as holdout_for_ingest
 from physlabel.ingest.abo import AboLayout
 from physlabel.ingest.abo500 import Abo500Layout
 from physlabel.ingest.common import ingest_object
@@ -62,8 +63,12 @@ class _IngestWork:
 
 def ingest(src: str | Path, ws_root: str | Path, *, layout: str = "auto", views: int | None = None,
            force: bool = False, workers: int = 1, materials: str | Path | None = None,
-           listings: str | Path | None = None, progress: bool = True) -> StageReport:
-    """Build (or extend) workspace `ws_root` from `src`; finished objects are skipped on rerun."""
+           listings: str | Path | None = None, progress: bool = True,
+           holdout: str | Path | None = None) -> StageReport:
+    """Build (or extend) workspace `ws_root` from `src`; finished objects are skipped on rerun.
+
+    `holdout`: an ABO-500 folder (or its splits.json) whose test items go to the test split
+    (physlabel.holdout); an ABO-500 source holds its own test list out anyway."""
     src = Path(src)
     if views is not None and views < 1:
         raise UserError("--views must be at least 1")
@@ -72,8 +77,12 @@ def ingest(src: str | Path, ws_root: str | Path, *, layout: str = "auto", views:
     ws_path = Path(ws_root)
     if (ws_path / "workspace.json").is_file() and materials is None:
         table = Workspace.open(ws_path).materials  # keep the table the workspace was built with
+    held = holdout_for_ingest(reader, holdout, ws_path)
     ws = Workspace.create(ws_path, info={"source": str(src.resolve()), "layout": reader.name,
-                                         "ingest": {"views": views}, "version": __version__}, table=table)
+                                         "ingest": {"views": views}, "version": __version__,
+                                         **({"holdout": held} if held else {})}, table=table)
+    for object_id in apply_holdout(ws):
+        log.warning("%s: moved to the test split (%s hold-out)", object_id, held["name"])
     ids = reader.list_objects()
     ids = _drop_duplicates(ws, ids)
     report = drive("ingest", ids, _IngestWork(ws, reader, views, force), workers=workers, progress=progress)

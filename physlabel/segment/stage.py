@@ -8,6 +8,7 @@ import numpy as np
 
 from physlabel.errors import ItemError, UserError
 from physlabel.fsutil import atomic_write_bytes
+from physlabel.identity import model_identity
 from physlabel.imageio import load_depth, load_mask, read_rgb, write_label_png
 from physlabel.segment.classical import ClassicalConfig, segment_classical
 from physlabel.segment.foreground import estimate_foreground
@@ -97,6 +98,9 @@ class SegmentStage:
         out: dict[str, Any] = {"backend": backend, "post": asdict(self.cfg.post.for_backend(backend)),
                                "use_depth": self.cfg.use_depth}
         out[backend] = asdict(self.cfg.classical if backend == "classical" else self.cfg.sam2)
+        if backend == "sam2":  # the model is known by its weights, not its folder name
+            out["sam2"].update(model_identity(self.cfg.sam2.model))
+            out["sam2"].pop("device")  # where it runs does not change the masks we keep
         return out
 
     def process(self, ws: Workspace, object_id: str) -> dict[str, Any]:
@@ -127,7 +131,7 @@ def segment(ws: Workspace, cfg: SegmentConfig = SegmentConfig(), *, force: bool 
     """Run the segment stage; `executor` options go to run_stage (executor="ray", ...)."""
     from physlabel.stages.runner import run_stage
 
-    if cfg.effective_backend == "sam2" and executor.get("executor", "local") == "local":
-        get_backend(cfg)  # a missing model is a UserError before any object is touched
-        # (on Ray the actors load it; a load failure there stops the run with its cause)
+    if cfg.effective_backend == "sam2" and executor.get("executor", "local") == "local" and workers <= 1:
+        get_backend(cfg)  # this process segments: a missing model is a UserError before any object
+        # (worker processes and Ray actors load their own; a load failure there stops the run with its cause)
     return run_stage(ws, SegmentStage(cfg), force=force, workers=workers, progress=progress, **executor)
