@@ -3,8 +3,12 @@
 Written from the architecture description in the VGGT paper; only the parameter *names* and
 shapes follow the published checkpoints, so the `aggregator.` sub-dict of the official
 VGGT-1B `model.pt` or of StreamVGGT `checkpoints.pth` (1210 tensors) loads with
-``strict=True``. For a single frame StreamVGGT's causal global attention equals plain global
-attention, so one class serves both.
+``strict=True``. The two differ only in global attention: VGGT's is full (every frame sees
+every frame), StreamVGGT's is causal (frame i sees frames <= i); `global_attention` picks one.
+For a single frame both compute the same function.
+
+Numerics follow upstream to float32 rounding (checked against facebookresearch/vggt and
+wzzheng/StreamVGGT, docs/training.md "Matching upstream"; pinned by tests/test_vggt_numerics.py).
 
 Shapes: images [B, S, 3, H, W] in [0, 1], H and W multiples of `patch_size` (pixels).
 Output: one tensor [B, S, P, 2*embed_dim] per depth, P = 5 + (H/14)(W/14) special+patch tokens.
@@ -41,7 +45,9 @@ class DinoV2(nn.Module):
     Parameter names: cls_token, pos_embed, register_tokens, mask_token,
     patch_embed.proj.*, blocks.N.*, norm.* — those of DINOv2 as embedded in VGGT.
     `pos_embed` covers a square grid of `img_size / patch_size` patches plus the class token
-    and is bicubically resized to other grids.
+    and is resized bicubically, with antialiasing, straight to other grids (no scale-factor
+    offset): the resize DINOv2 was used with in VGGT; without antialiasing a grid smaller than
+    the trained one gets other position embeddings.
     """
 
     def __init__(self, *, dim: int, depth: int, num_heads: int, patch_size: int = 14,
@@ -58,7 +64,7 @@ class DinoV2(nn.Module):
         self.mask_token = nn.Parameter(torch.zeros(1, dim))
         self.patch_embed = PatchEmbed(patch_size=patch_size, dim=dim)
         self.blocks = nn.ModuleList(
-            Block(dim=dim, num_heads=num_heads, mlp_ratio=mlp_ratio, init_values=init_values)
+            Block(dim=dim, num_heads=num_heads, mlp_ratio=mlp_ratio, init_values=init_values, norm_eps=1e-6)
             for _ in range(depth))
         self.norm = nn.LayerNorm(dim, eps=1e-6)
         if not self.pos_embed.is_meta:
@@ -72,7 +78,7 @@ class DinoV2(nn.Module):
         if (gh, gw) == (side, side):
             return self.pos_embed
         grid = patch_pos.reshape(1, side, side, -1).permute(0, 3, 1, 2).float()
-        grid = F.interpolate(grid, size=(gh, gw), mode="bicubic", align_corners=False)
+        grid = F.interpolate(grid, size=(gh, gw), mode="bicubic", align_corners=False, antialias=True)
         grid = grid.permute(0, 2, 3, 1).reshape(1, gh * gw, -1).to(patch_pos.dtype)
         return torch.cat([cls_pos, grid], dim=1)
 
@@ -116,7 +122,10 @@ class Aggregator(nn.Module):
 
     Defaults are VGGT-1B: embed_dim 1024, depth 24, 16 heads, a ViT-L/14 reg4 patch embed.
     The same class at small width/depth is the project's CPU `tiny` backbone.
+    `global_attention`: "full" (VGGT) or "causal" (StreamVGGT: frame i attends to frames <= i).
     """
+
+    GLOBAL_ATTENTION = ("full", "causal")
 
     patch_start_idx = 5  # 1 camera + 4 register tokens precede the patch tokens of every frame
 
@@ -124,10 +133,13 @@ class Aggregator(nn.Module):
                  mlp_ratio: float = 4.0, patch_size: int = 14, img_size: int = 518,
                  patch_embed_depth: int = 24, patch_embed_heads: int = 16,
                  num_register_tokens: int = 4, rope_freq: float = 100.0,
-                 init_values: float = 0.01) -> None:
+                 init_values: float = 0.01, global_attention: str = "full") -> None:
         super().__init__()
         if num_register_tokens + 1 != self.patch_start_idx:
             raise ValueError("the VGGT token layout needs exactly 4 register tokens")
+        if global_attention not in self.GLOBAL_ATTENTION:
+            raise ValueError(f"unknown global_attention {global_attention!r} (full, causal)")
+        self.global_attention = global_attention
         self.embed_dim, self.depth, self.patch_size = embed_dim, depth, patch_size
         self.patch_embed = DinoV2(dim=embed_dim, depth=patch_embed_depth, num_heads=patch_embed_heads,
                                   patch_size=patch_size, img_size=img_size, mlp_ratio=mlp_ratio,
@@ -184,11 +196,15 @@ class Aggregator(nn.Module):
         pos = torch.cat([torch.zeros(self.patch_start_idx, 2, dtype=pos.dtype, device=pos.device), pos])
         frame_pos = pos[None].expand(b * s, -1, -1)
         global_pos = pos[None].expand(b, -1, -1).reshape(b, 1, p, 2).expand(b, s, p, 2).reshape(b, s * p, 2)
+        mask = None
+        if self.global_attention == "causal" and s > 1:
+            frame = torch.arange(s, device=images.device).repeat_interleave(p)
+            mask = frame[:, None] >= frame[None, :]                        # query frame >= key frame
         outputs: list[torch.Tensor] = []
         for i in range(wanted[-1] + 1):
             tokens = self.frame_blocks[i](tokens.reshape(b * s, p, c), frame_pos)
             frame_out = tokens.reshape(b, s, p, c)
-            tokens = self.global_blocks[i](tokens.reshape(b, s * p, c), global_pos)
+            tokens = self.global_blocks[i](tokens.reshape(b, s * p, c), global_pos, mask)
             global_out = tokens.reshape(b, s, p, c)
             if i in wanted:
                 outputs.append(torch.cat([frame_out, global_out], dim=-1))

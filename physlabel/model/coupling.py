@@ -53,7 +53,8 @@ class AttentionCoupling(nn.Module):
         self.embed = nn.Parameter(torch.zeros(1, n_props, dim))
         if not self.embed.is_meta:
             nn.init.normal_(self.embed, std=0.02)
-        self.blocks = nn.ModuleList(Block(dim=dim, num_heads=num_heads, mlp_ratio=mlp_ratio) for _ in range(layers))
+        self.blocks = nn.ModuleList(Block(dim=dim, num_heads=num_heads, mlp_ratio=mlp_ratio, norm_eps=1e-6)
+                                    for _ in range(layers))
         self.norm = nn.LayerNorm(dim)
 
     def forward(self, b: torch.Tensor) -> list[torch.Tensor]:

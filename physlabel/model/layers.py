@@ -43,7 +43,8 @@ class Attention(nn.Module):
     """Multi-head self-attention with optional per-head QK LayerNorm and rotary positions.
 
     `rope` is a callable (q_or_k [B, heads, N, head_dim], positions [B, N, 2]) -> same shape;
-    it is applied after the QK norm, as in VGGT.
+    it is applied after the QK norm, as in VGGT. `mask` (bool, True = may attend) restricts
+    which keys each query sees (StreamVGGT's causal global attention).
     """
 
     def __init__(self, *, dim: int, num_heads: int, qkv_bias: bool = True, qk_norm: bool = False,
@@ -59,14 +60,15 @@ class Attention(nn.Module):
         self.proj = nn.Linear(dim, dim)
         self.rope = rope
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, pos: torch.Tensor | None = None,
+                mask: torch.Tensor | None = None) -> torch.Tensor:
         b, n, c = x.shape
         qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
         q, k, v = qkv.unbind(0)
         q, k = self.q_norm(q), self.k_norm(k)
         if self.rope is not None and pos is not None:
             q, k = self.rope(q, pos), self.rope(k, pos)
-        out = F.scaled_dot_product_attention(q, k, v)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return self.proj(out.transpose(1, 2).reshape(b, n, c))
 
 
@@ -74,21 +76,25 @@ class Block(nn.Module):
     """Pre-norm transformer block: x + ls1(attn(norm1 x)); x + ls2(mlp(norm2 x)).
 
     `init_values=None` drops the layer scale (used by the small coupling transformer).
+    `norm_eps` is that of norm1/norm2: VGGT's frame and global blocks use the PyTorch default
+    1e-5, the DINOv2 blocks inside its patch embed 1e-6 (features differ beyond 1e-5 otherwise).
     """
 
     def __init__(self, *, dim: int, num_heads: int, mlp_ratio: float = 4.0, qkv_bias: bool = True,
                  qk_norm: bool = False, init_values: float | None = None, dropout: float = 0.0,
+                 norm_eps: float = 1e-5,
                  rope: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None) -> None:
         super().__init__()
-        self.norm1 = nn.LayerNorm(dim, eps=1e-6)
+        self.norm1 = nn.LayerNorm(dim, eps=norm_eps)
         self.attn = Attention(dim=dim, num_heads=num_heads, qkv_bias=qkv_bias, qk_norm=qk_norm, rope=rope)
         self.ls1 = LayerScale(dim=dim, init_value=init_values) if init_values else nn.Identity()
-        self.norm2 = nn.LayerNorm(dim, eps=1e-6)
+        self.norm2 = nn.LayerNorm(dim, eps=norm_eps)
         self.mlp = Mlp(dim=dim, hidden=int(dim * mlp_ratio), dropout=dropout)
         self.ls2 = LayerScale(dim=dim, init_value=init_values) if init_values else nn.Identity()
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor | None = None) -> torch.Tensor:
-        x = x + self.ls1(self.attn(self.norm1(x), pos))
+    def forward(self, x: torch.Tensor, pos: torch.Tensor | None = None,
+                mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.ls1(self.attn(self.norm1(x), pos, mask))
         return x + self.ls2(self.mlp(self.norm2(x)))
 
 
