@@ -48,6 +48,12 @@ _C = click.Choice
 @click.option("--train-split", help="Split trained on [train].")
 @click.option("--val-split", help="Split validated on each epoch [validation].")
 @click.option("--max-train-batches", type=int, help="Cap batches per epoch, 0 = all (smoke runs) [0].")
+@click.option("--warm-start-lr-mult", type=float, help="LR factor for backbone parameters loaded from --weights "
+              "when they are trained (--backbone-train global/full) [0.1].")
+@click.option("--holdout", type=click.Path(exists=True), help="ABO-500 folder (or splits.json): refuse shards whose "
+              "train/validation rows hold its test items (shards made with a hold-out carry their list anyway).")
+@click.option("--allow-test-objects", is_flag=True, default=None,
+              help="Train even when the train/validation shards hold ABO-500 test objects (the report's benchmark).")
 @click.option("--no-progress", is_flag=True, help="No progress bars.")
 def train(shards: str | None, out: str | None, backbone: str, weights: str | None, resume: bool,
           print_params: bool, no_progress: bool, cache_features: bool, **opts: Any) -> None:

@@ -43,6 +43,11 @@ class TrainConfig:
     num_workers: int = 2
     shuffle_buffer: int = 64               # rows shuffled in memory (bounded, streaming)
     max_train_batches: int = 0             # 0 = whole split; >0 caps an epoch (smoke runs)
+    allow_test_objects: bool = False       # True: train even on shards holding ABO-500 test objects
+    holdout: str = ""                      # an ABO-500 folder whose test items the shards must not hold
+    # lr factor of backbone parameters loaded from --weights when they are trained (the
+    # report's "warm-start LR multiplier"; see training.loop.param_groups)
+    warm_start_lr_mult: float = 0.1
     # normalisation of the targets (stored in the checkpoint, used by the predictor)
     friction_range: tuple[float, float] = (0.0, 1.0)        # mu, direct
     shore_range: tuple[float, float] = (0.0, 200.0)         # Shore 0-200 axis -> [0, 1]

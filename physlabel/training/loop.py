@@ -20,6 +20,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from physlabel.errors import UserError
+from physlabel.holdout import read_abo500_test_items, refuse_test_objects
 from physlabel.model.physvggt import PROPERTIES, ModelConfig, PhysVGGT
 from physlabel.training import cache as fcache
 from physlabel.training.checkpoint import (checkpoint_dir, load_backbone_weights, load_training_state,
@@ -28,6 +29,7 @@ from physlabel.training.config import TrainConfig
 from physlabel.training.data import ShardStream, make_loader, resolve_shard_dir, split_files
 from physlabel.training.losses import total_loss, valid_targets
 from physlabel.training.plots import plot_curves
+from physlabel.training.ranges import training_ranges
 
 log = logging.getLogger(__name__)
 # On resume these come from the new invocation; everything else from RUN/config.json.
@@ -51,7 +53,25 @@ def _device(spec: str, local_rank: int) -> torch.device:
 
 
 def _to(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
-    return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+    """On the device; with view sets ([B, S, ...]) the targets are flattened to one per view,
+    [B*S, ...], as the model's outputs are, while the images stay [B, S, 3, H, W] so that the
+    backbone sees each set's views together."""
+    out = {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+    if out["image"].dim() == 5:
+        for k in ("target", "fg", "log_mass"):
+            out[k] = out[k].flatten(0, 1)
+    return out
+
+
+def param_groups(model: PhysVGGT, cfg: TrainConfig, *, pretrained: bool) -> list[dict[str, Any]]:
+    """AdamW groups: backbone parameters that start from pretrained weights (--weights) and are
+    trained (--backbone-train global/full) get lr x warm_start_lr_mult (the report's warm-start
+    multiplier, 0.1); everything else, the heads and a backbone trained from scratch, gets lr."""
+    warm = {id(p) for p in model.backbone.parameters()} if pretrained else set()
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    groups = [{"params": [p for p in trainable if id(p) not in warm], "lr": cfg.lr},
+              {"params": [p for p in trainable if id(p) in warm], "lr": cfg.lr * cfg.warm_start_lr_mult}]
+    return [g for g in groups if g["params"]]
 
 
 class _Runner:
@@ -149,6 +169,8 @@ def train(shards: str | Path, out: str | Path, *, model_config: ModelConfig, tra
     train_files, val_files = split_files(data_dir, cfg.train_split), split_files(data_dir, cfg.val_split)
     if not train_files:
         raise UserError(f"no {cfg.train_split}-*.parquet shards in {data_dir}")
+    if not cfg.allow_test_objects:  # the report's benchmark objects never train (physlabel.holdout)
+        refuse_test_objects(train_files + val_files, read_abo500_test_items(cfg.holdout) if cfg.holdout else ())
     if mcfg.name != "tiny" and not weights:
         raise UserError(f"--backbone {mcfg.name} needs --weights PATH (a local checkpoint; nothing is downloaded)")
     if cfg.cache_features and mcfg.backbone_train != "frozen":
@@ -167,7 +189,8 @@ def train(shards: str | Path, out: str | Path, *, model_config: ModelConfig, tra
                                "backbone_in_checkpoint": bool(include_backbone),
                                "parameter_counts": model.parameter_counts()})
     params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+    opt = torch.optim.AdamW(param_groups(model, cfg, pretrained=bool(weights)), lr=cfg.lr, betas=cfg.betas,
+                            weight_decay=cfg.weight_decay)
     state: dict[str, Any] = {"step": 0, "history": [], "baseline": None, "best_val_loss": None}
     start_epoch = 1
     if resume:
@@ -177,6 +200,8 @@ def train(shards: str | Path, out: str | Path, *, model_config: ModelConfig, tra
         state = load_training_state(model, opt, ck)
         start_epoch = state.pop("epoch") + 1
         report(f"resuming after epoch {start_epoch - 1} from {ck}")
+    if not state.get("train_ranges"):  # stored in every checkpoint; the predictor flags what lies outside
+        state["train_ranges"] = training_ranges(train_files, cfg.train_split)
     net: torch.nn.Module = model
     if world > 1:
         # A trainable backbone has tokens a single-frame input never uses (the other-frames
@@ -186,13 +211,15 @@ def train(shards: str | Path, out: str | Path, *, model_config: ModelConfig, tra
             find_unused_parameters=model.backbone_mode != "frozen")
 
     train_ds = ShardStream(files=train_files, crop=cfg.crop, norm=norm, split=cfg.train_split, shuffle=True,
-                           shuffle_buffer=cfg.shuffle_buffer, seed=cfg.seed, rank=rank, world_size=world)
-    # Validation runs on rank 0 over the whole split, so its numbers are never partial.
+                           shuffle_buffer=cfg.shuffle_buffer, seed=cfg.seed, rank=rank, world_size=world,
+                           views_per_sample=cfg.views_per_sample)
+    # Validation runs on rank 0 over the whole split, so its numbers are never partial; one
+    # view at a time, as the model is used (the report infers from a single image).
     val_ds = ShardStream(files=val_files, crop=cfg.crop, norm=norm, split=cfg.val_split,
                          shuffle=False) if val_files and rank == 0 else None
     cache = None
     if cfg.cache_features:
-        n_img = train_ds.num_rows + (val_ds.num_rows if val_ds else 0)
+        n_img = train_ds.num_samples * cfg.views_per_sample + (val_ds.num_rows if val_ds else 0)
         est = fcache.estimate_bytes(images=n_img, layers=len(mcfg.dpt_layers), crop=cfg.crop,
                                     patch_size=mcfg.patch_size, token_dim=mcfg.token_dim)
         root = Path(cfg.cache_dir) if cfg.cache_dir else run / "feature_cache"
@@ -213,7 +240,7 @@ def train(shards: str | Path, out: str | Path, *, model_config: ModelConfig, tra
         t0, seen, loss_sum, nb = time.perf_counter(), 0, 0.0, 0
         sums = torch.zeros(len(PROPERTIES) + 1, dtype=torch.float64)
         cnts = torch.zeros(len(PROPERTIES) + 1, dtype=torch.float64)
-        bar = tqdm(total=train_ds.num_rows // (cfg.batch_size * world), desc=f"epoch {epoch}/{cfg.epochs}",
+        bar = tqdm(total=train_ds.num_samples // (cfg.batch_size * world), desc=f"epoch {epoch}/{cfg.epochs}",
                    unit="batch", disable=not show)
         it = iter(loader)
         while True:
@@ -240,7 +267,7 @@ def train(shards: str | Path, out: str | Path, *, model_config: ModelConfig, tra
             lm = batch["log_mass"].cpu()
             sums[-1] += float(lm[torch.isfinite(lm)].sum())
             cnts[-1] += int(torch.isfinite(lm).sum())
-            nb, seen, loss_sum = nb + 1, seen + batch["image"].shape[0], loss_sum + parts["loss"]
+            nb, seen, loss_sum = nb + 1, seen + batch["target"].shape[0], loss_sum + parts["loss"]
             state["step"] += 1
             bar.update(1)
             bar.set_postfix(loss=f"{parts['loss']:.4f}", img_s=f"{seen * world / (time.perf_counter() - t0):.1f}")
