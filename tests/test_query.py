@@ -115,7 +115,7 @@ def test_retries_are_bounded_and_failures_recorded(tmp_path):
     assert not ws.has_record("query", "obj00")
     assert report.counts["failed"] == 1 and report.exit_code == 1
     failure = ws.failure_records("query")["obj00"]
-    assert failure["kind"] == "transient" and "2 of 2 model calls failed (http_5xx" in failure["reason"]
+    assert failure["kind"] == "transient" and "2 of 2 model calls failed (2x http_5xx" in failure["reason"]
 
 
 def test_low_confidence_is_kept_and_excluded(tmp_path):
@@ -151,16 +151,16 @@ def test_dialect_payloads(tmp_path, dialect):
         assert body["format"]["properties"]["material"]["enum"] == ws.materials.names
         assert isinstance(body["messages"][0]["images"][0], str) and body["options"]["temperature"] == 0
         return
-    rf = body["response_format"]
     assert body["temperature"] == 0
     image = body["messages"][0]["content"][1]["image_url"]["url"]
     assert image.startswith("data:image/jpeg;base64,")
-    if dialect == "llama-cpp-python":
-        assert rf["type"] == "json_object" and "minimum" not in rf["schema"]["properties"]["shore_min"]
-    elif dialect == "llamacpp":
-        assert rf["type"] == "json_schema" and "schema" in rf["json_schema"]
+    # the compact-answer constraints themselves: test_answer_constraints.py
+    if dialect in ("llama-cpp-python", "llamacpp"):
+        assert body["grammar"].startswith("root ::= ") and "response_format" not in body
+    elif dialect == "vllm":
+        assert "regex" in body["structured_outputs"] and "response_format" not in body
     else:
-        assert rf["json_schema"]["strict"] is True
+        assert body["response_format"]["json_schema"]["strict"] is True
 
 
 def test_three_panels():

@@ -84,7 +84,7 @@ def test_failed_composite_keeps_the_vote_counts_it_and_is_retried(synth_src, tmp
         report = run_stage(ws, RefineStage(backend="http", backend_options=opts), progress=False)
     # counted and explained, not "done": the run exits non-zero and the report says why
     assert report.counts["done"] == 0 and report.counts["partial"] == n and report.exit_code == 1
-    assert "composite correction failed (server error (HTTP 500)" in report.summary()
+    assert "composite correction failed (server error (HTTP 500: injected: engine dead)" in report.summary()
     assert ws.read_report("refine")["composite"] == {"failed": n}
     for o, rec in ws.iter_records("refine"):
         assert rec["composite"]["status"] == "failed" and rec["composite"]["error_kind"] == "http_5xx"

@@ -17,6 +17,7 @@ import pytest
 from PIL import Image
 
 import factories as f
+from test_hostile_inputs import FOLDER_CASES, outside_folder
 from physlabel.errors import WorkspaceError
 from physlabel.ingest import ingest
 from physlabel.query.stage import QueryStage
@@ -28,28 +29,17 @@ EXE = str(Path(sys.executable).with_name("physlabel"))
 
 
 def _bad_corpus(src: Path) -> dict[str, str]:
-    """Objects that must fail, with a word their reason must contain."""
+    """Objects that must fail, with a word their reason must contain: every hostile folder
+    case of test_hostile_inputs, plus a few more."""
     f.folder_object(src, "good1")
     f.folder_object(src, "good2")
     expect = {}
-    root = f.folder_object(src, "truncated", views=1, gt=False)
-    data = (root / "000.png").read_bytes()
-    (root / "000.png").write_bytes(data[: len(data) // 3])
-    expect["truncated"] = "truncated"
-    root = f.folder_object(src, "zerobyte", views=1, gt=False)
-    (root / "000.png").write_bytes(b"")
-    expect["zerobyte"] = "empty"
+    outside = outside_folder(src.parent)
+    for build in FOLDER_CASES.values():
+        expect.update(build(src, outside)[0])
     root = f.folder_object(src, "textfile", views=1, gt=False)
     (root / "000.png").write_text("this is not an image")
     expect["textfile"] = "unreadable"
-    root = src / "huge"
-    root.mkdir()
-    Image.new("1", (9000, 8000)).save(root / "000.png")  # 72 MP, a few kB on disk
-    expect["huge"] = "too large"
-    root = src / "tiny"
-    root.mkdir()
-    Image.new("RGB", (8, 8), (200, 10, 10)).save(root / "000.png")
-    expect["tiny"] = "too small"
     (src / "noviews").mkdir()
     (src / "noviews" / "meta.json").write_text("{}")
     expect["noviews"] = "no view images"
@@ -58,11 +48,6 @@ def _bad_corpus(src: Path) -> dict[str, str]:
     cams["views"]["000"]["width"] = 640
     (root / "cameras.json").write_text(json.dumps(cams))
     expect["badcams"] = "inconsistent cameras"
-    root = f.folder_object(src, "escape", views=1, gt=False)
-    cams = json.loads((root / "cameras.json").read_text())
-    cams["views"]["001"] = {"file": "../../../etc/hostname", "K": f.K}
-    (root / "cameras.json").write_text(json.dumps(cams))
-    expect["escape"] = "escapes"
     f.folder_object(src, "DUP", views=1)
     f.folder_object(src, "dup", views=1)  # collides with DUP on case-insensitive filesystems
     expect["dup"] = "duplicate"

@@ -7,14 +7,17 @@ from pathlib import Path
 from typing import Any
 
 from physlabel import __version__
-from physlabel.errors import UserError, storage_error
+from physlabel.errors import ItemError, UserError
+from physlabel.fsutil import is_utf8, printable
 from physlabel.holdout import apply_to_records as apply_holdout, for_ingest as holdout_for_ingest
 from physlabel.ingest.abo import AboLayout
 from physlabel.ingest.abo500 import Abo500Layout
 from physlabel.ingest.common import ingest_object
 from physlabel.ingest.folder import FolderLayout
 from physlabel.material_table import load_table
-from physlabel.stages.runner import DONE, FAILED, SKIPPED, StageReport, describe_exception, drive
+from physlabel.stages.executors import LocalExecutor
+from physlabel.stages.report import SKIPPED, Outcome, StageReport
+from physlabel.stages.runner import run_item
 from physlabel.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -42,23 +45,25 @@ class _IngestWork:
     views: int | None
     force: bool
 
-    def __call__(self, object_id: str) -> tuple[str, str | None]:
+    def __call__(self, object_id: str) -> Outcome:
         ws = self.ws
+        if not is_utf8(object_id):
+            # its undecodable bytes must reach no file name, record or terminal: fail it by its printable name
+            return run_item(ws, "ingest", printable(object_id), lambda: _not_utf8(object_id))[0]
         try:
-            if ws.has_record("ingest", object_id) and not self.force:
-                return SKIPPED, None
-            record = ingest_object(ws, self.reader.load_object(object_id), views=self.views)
-        except Exception as exc:
-            if (fatal := storage_error(exc)) is not None:
-                raise fatal from None
-            reason = describe_exception(exc)
-            ws.record_failure("ingest", object_id, reason)
-            return FAILED, reason
-        try:
-            ws.write_record("ingest", object_id, {"version": __version__, **record})
-        except OSError as exc:
-            raise (storage_error(exc) or exc) from None
-        return DONE, None
+            if not self.force and ws.has_record("ingest", object_id):
+                return Outcome(SKIPPED)
+        except ItemError:
+            pass  # an invalid id: ingest_object fails it with the reason
+        outcome, _ = run_item(ws, "ingest", object_id,
+                              lambda: ingest_object(ws, self.reader.load_object(object_id), views=self.views),
+                              lambda record: {"version": __version__, **record})
+        return outcome
+
+
+def _not_utf8(object_id: str):
+    raise ItemError(f"object folder {printable(object_id)!r} has a name that is not valid UTF-8; "
+                    "rename it (letters, digits, '.', '_', '-')")
 
 
 def ingest(src: str | Path, ws_root: str | Path, *, layout: str = "auto", views: int | None = None,
@@ -73,20 +78,25 @@ def ingest(src: str | Path, ws_root: str | Path, *, layout: str = "auto", views:
     if views is not None and views < 1:
         raise UserError("--views must be at least 1")
     reader = open_layout(src, layout, Path(listings) if listings else None)
+    if hasattr(reader, "preload"):
+        reader.preload()  # a bad file shared by all objects stops here, before the workspace is touched
     table = load_table(materials)
     ws_path = Path(ws_root)
-    if (ws_path / "workspace.json").is_file() and materials is None:
-        table = Workspace.open(ws_path).materials  # keep the table the workspace was built with
+    if (ws_path / "workspace.json").is_file():
+        old = Workspace.open(ws_path)  # a corrupt workspace.json stops here, naming itself
+        if materials is None:
+            table = old.materials  # keep the table the workspace was built with
     held = holdout_for_ingest(reader, holdout, ws_path)
     ws = Workspace.create(ws_path, info={"source": str(src.resolve()), "layout": reader.name,
                                          "ingest": {"views": views}, "version": __version__,
                                          **({"holdout": held} if held else {})}, table=table)
     for object_id in apply_holdout(ws):
         log.warning("%s: moved to the test split (%s hold-out)", object_id, held["name"])
-    ids = reader.list_objects()
-    ids = _drop_duplicates(ws, ids)
-    report = drive("ingest", ids, _IngestWork(ws, reader, views, force), workers=workers, progress=progress)
-    ws.write_report("ingest", {**report.as_dict(), "layout": reader.name, "source": str(src)})
+    with ws.lock():
+        ids = _drop_duplicates(ws, reader.list_objects())
+        report = LocalExecutor(workers=workers).map("ingest", ids, _IngestWork(ws, reader, views, force),
+                                                   progress=progress)
+        ws.write_report("ingest", {**report.as_dict(), "layout": reader.name, "source": str(src)})
     return report
 
 
@@ -97,7 +107,8 @@ def _drop_duplicates(ws: Workspace, ids: list[str]) -> list[str]:
     for object_id in ids:
         key = object_id.lower()
         if key in seen:
-            ws.record_failure("ingest", object_id, f"duplicate object id: {object_id!r} collides with {seen[key]!r}")
+            ws.record_failure("ingest", printable(object_id),
+                              printable(f"duplicate object id: {object_id!r} collides with {seen[key]!r}"))
             continue
         seen[key] = object_id
         keep.append(object_id)

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from physlabel.errors import ItemError, UserError
-from physlabel.fsutil import atomic_write_bytes, atomic_path, read_inside
+from physlabel.fsutil import atomic_write_bytes, atomic_path, printable, read_inside
 from physlabel.holdout import split_of
 from physlabel.imageio import load_depth, load_image, load_mask, read_label_png, write_label_png
 from physlabel.material_table import MaterialTable
@@ -205,7 +205,7 @@ def ingest_object(ws: Workspace, obj: SourceObject, *, views: int | None = None)
         try:
             entries.append(_ingest_view(ws, obj, view, gt_ids))
         except ItemError as exc:
-            failed.append({"view": view.name, "reason": str(exc)})
+            failed.append({"view": printable(view.name), "reason": str(exc)})
     if not entries:
         raise ItemError(f"no usable views ({failed[0]['reason']})")
     return {

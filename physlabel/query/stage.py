@@ -201,9 +201,16 @@ class QueryStage(VLMStage):
             return {**base, "status": ERROR, "error_kind": result.error_kind, "error": result.error}
         checked = validate_part_answer(result.text, vocabulary, self.min_confidence)
         if checked.answer is None:
-            return {**base, "status": INVALID, "error_kind": "invalid_answer", "error": checked.error,
-                    "raw": result.text[:500]}
+            kind, error = invalid_kind(result, checked.error)
+            return {**base, "status": INVALID, "error_kind": kind, "error": error, "raw": result.text[:500]}
         return {**base, **checked.answer, "status": checked.status}
+
+
+def invalid_kind(result: CallResult, error: str) -> tuple[str, str]:
+    """(error kind, reason) of an unusable answer: cut off by the token budget, or wrong."""
+    if result.truncated:
+        return "truncated", f"answer cut off by the token budget (finish_reason length): {error}"
+    return "invalid_answer", error
 
 
 def check_calls(results: list[CallResult]) -> None:
@@ -215,7 +222,8 @@ def check_calls(results: list[CallResult]) -> None:
         return
     kinds = collections.Counter(r.error_kind for r in failed)
     first = next(r for r in failed if r.error_kind == kinds.most_common(1)[0][0])
-    text = f"{len(failed)} of {len(results)} model calls failed ({first.error_kind}: {first.error})"
+    others = "".join(f"; {n}x {k}" for k, n in kinds.most_common()[1:])
+    text = f"{len(failed)} of {len(results)} model calls failed ({kinds[first.error_kind]}x {first.error_kind}: {first.error}{others})"
     raise (TransientError if any(k in TRANSIENT_KINDS for k in kinds) else ItemError)(text)
 
 

@@ -73,12 +73,15 @@ def build_composite(views: list[ViewParts], *, tile: int = 320, labels: dict[tup
     return Composite(image=canvas, tags=tags)
 
 
-def refine_schema(vocabulary: list[str], tags: list[str]) -> dict[str, Any]:
+def refine_schema(vocabulary: list[str], tags: list[str], *, max_part: int, max_items: int) -> dict[str, Any]:
+    """The corrections answer: at most one entry per (view, part) of the composite, part ids
+    bounded, so the answer has a bounded length (vlm/constrain.py sizes max_tokens from it)."""
     return {
         "type": "object",
-        "properties": {"corrections": {"type": "array", "items": {
+        "properties": {"corrections": {"type": "array", "maxItems": max(int(max_items), 0), "items": {
             "type": "object",
-            "properties": {"view": {"type": "string", "enum": list(tags)}, "part": {"type": "integer", "minimum": 1},
+            "properties": {"view": {"type": "string", "enum": list(tags)},
+                           "part": {"type": "integer", "minimum": 1, "maximum": max(int(max_part), 1)},
                            "material": {"type": "string", "enum": list(vocabulary)}},
             "required": ["view", "part", "material"], "additionalProperties": False}}},
         "required": ["corrections"], "additionalProperties": False,

@@ -10,7 +10,7 @@ from physlabel.fsutil import atomic_write_bytes
 from physlabel.imageio import load_depth, read_label_png, read_rgb
 from physlabel.labels import ACCEPTED, gt_truth_of_parts
 from physlabel.query.panels import encode
-from physlabel.query.stage import VLMStage
+from physlabel.query.stage import VLMStage, invalid_kind
 from physlabel.refine.composite import build_composite, parse_corrections, refine_schema
 from physlabel.refine.correspondence import ViewParts, build_tracks
 from physlabel.refine.vote import vote
@@ -94,7 +94,9 @@ class RefineStage(VLMStage):
         if self.preview:
             atomic_write_bytes(ws.object_dir(object_id) / "refine" / "composite.jpg", data)
         parts_of = {v.name: set(v.part_ids()) for v in views}
-        request = VLMRequest(images=[data], mime=mime, prompt=prompt, schema=refine_schema(vocabulary, list(comp.tags)),
+        schema = refine_schema(vocabulary, list(comp.tags), max_part=max((max(p, default=1) for p in parts_of.values()), default=1),
+                               max_items=sum(len(p) for p in parts_of.values()))
+        request = VLMRequest(images=[data], mime=mime, prompt=prompt, schema=schema,
                              task="refine", hints=self._hints(ws, object_id, views, raw))
         result = client.ask(request, lambda text: parse_corrections(text, comp.tags, parts_of, vocabulary)[0] is not None)
         info: dict[str, Any] = {"cached": result.cached, "attempts": result.attempts, "latency_s": round(result.latency_s, 4)}
@@ -102,7 +104,8 @@ class RefineStage(VLMStage):
             return {}, {**info, "status": "failed", "error_kind": result.error_kind, "reason": result.error}
         good, dropped = parse_corrections(result.text, comp.tags, parts_of, vocabulary)
         if good is None:
-            return {}, {**info, "status": "failed", "error_kind": "invalid_answer", "reason": dropped[0], "raw": result.text[:500]}
+            kind, reason = invalid_kind(result, dropped[0])
+            return {}, {**info, "status": "failed", "error_kind": kind, "reason": reason, "raw": result.text[:500]}
         return ({(c["view"], c["part"]): c["material"] for c in good},
                 {**info, "status": "ok", "corrections": good, "dropped": dropped})
 

@@ -39,7 +39,7 @@ def resolve_shard_dir(path: str | Path) -> Path:
 
 
 def split_files(data_dir: Path, split: str) -> list[Path]:
-    return shards.shard_files(data_dir, split)
+    return shards.checked_shards(shards.shard_files(data_dir, split))
 
 
 def count_rows(files: list[Path]) -> int:

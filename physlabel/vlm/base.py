@@ -35,6 +35,7 @@ class Completion:
     latency_s: float = 0.0
     attempts: int = 1
     mock: bool = False
+    finish_reason: str | None = None  # "stop", "length" (the token budget ran out), ...
 
 
 # Call failures that say nothing about the item (the server was down, slow or overloaded):

@@ -25,6 +25,11 @@ class CallResult:
     mock: bool = False
     error_kind: str | None = None
     error: str | None = None
+    finish_reason: str | None = None  # "length": the answer was cut off by the token budget
+
+    @property
+    def truncated(self) -> bool:
+        return self.finish_reason == "length"
 
 
 class VLMClient:
@@ -60,7 +65,8 @@ class VLMClient:
         hit = self.cache.get(key) if self.cache is not None else None
         if hit is not None:
             return CallResult(text=hit["text"], cached=True, usage=hit.get("usage", {}),
-                              latency_s=0.0, attempts=0, mock=hit.get("mock", False))
+                              latency_s=0.0, attempts=0, mock=hit.get("mock", False),
+                              finish_reason=hit.get("finish_reason"))
         with self._lock:
             leader = self._inflight.get(key)
             if leader is None:
@@ -68,7 +74,7 @@ class VLMClient:
         if leader is not None:
             first = leader.result()
             return CallResult(text=first.text, cached=first.text is not None, usage={}, attempts=0, mock=first.mock,
-                              error_kind=first.error_kind, error=first.error)
+                              error_kind=first.error_kind, error=first.error, finish_reason=first.finish_reason)
         try:
             result = self._call(key, request, is_valid)
             mine.set_result(result)
@@ -98,9 +104,10 @@ class VLMClient:
                               attempts=attempts + exc.attempts, error_kind=exc.kind, error=str(exc))
         assert completion is not None
         result = CallResult(text=completion.text, cached=False, usage=usage, latency_s=time.perf_counter() - start,
-                            attempts=attempts, mock=completion.mock)
+                            attempts=attempts, mock=completion.mock, finish_reason=completion.finish_reason)
         if self.cache is not None:
-            self.cache.put(key, {"text": completion.text, "usage": usage, "mock": completion.mock})
+            self.cache.put(key, {"text": completion.text, "usage": usage, "mock": completion.mock,
+                                 "finish_reason": completion.finish_reason})
         return result
 
     def submit(self, request: VLMRequest, is_valid: Callable[[str], bool] = lambda _: True) -> Future:

@@ -2,7 +2,8 @@
 
 It is a mock: it answers with `answer_fn(request_json) -> str` (the message content) and
 can inject faults per request: slow answers, HTTP 500, 429 with Retry-After, malformed
-JSON content, a wrong material, a truncated body, or a hang past the client's timeout.
+JSON content, a wrong material, a truncated body, a hang past the client's timeout, or an
+answer cut off by the token budget (`length`: half the content, finish_reason "length").
 Binds to 127.0.0.1 only.
 """
 from __future__ import annotations
@@ -15,7 +16,7 @@ import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any, Callable
 
-FAULTS = ("slow", "500", "429", "malformed", "wrong_material", "truncated", "hang")
+FAULTS = ("slow", "500", "429", "malformed", "wrong_material", "truncated", "hang", "length")
 
 
 def default_answer(body: dict[str, Any]) -> str:
@@ -30,8 +31,10 @@ def default_answer(body: dict[str, Any]) -> str:
 class FakeVLMServer:
     def __init__(self, *, answer_fn: Callable[[dict[str, Any]], str] = default_answer, delay_s: float = 0.0,
                  faults: Callable[[int], str | None] | None = None, slow_s: float = 0.5, hang_s: float = 3.0,
-                 retry_after: str = "1", log_path: str | None = None, models: tuple[str, ...] = ("m",)):
+                 retry_after: str = "1", log_path: str | None = None, models: tuple[str, ...] = ("m",),
+                 version: str | None = None):
         self.models = models  # what GET /v1/models and /api/tags list (the client's preflight)
+        self.version = version  # what GET /version answers (vLLM's; None: 404 like other servers)
         self.answer_fn, self.delay_s, self.faults = answer_fn, delay_s, faults or (lambda i: None)
         self.slow_s, self.hang_s, self.retry_after = slow_s, hang_s, retry_after
         self.requests: list[dict[str, Any]] = []
@@ -58,6 +61,8 @@ class FakeVLMServer:
                     body = {"models": [{"name": m, "model": m} for m in server.models]}
                 elif self.path.startswith("/v1/models"):
                     body = {"object": "list", "data": [{"id": m, "object": "model"} for m in server.models]}
+                elif self.path.startswith("/version") and server.version:
+                    body = {"version": server.version}
                 else:
                     return self._send(404, b'{"error": "not found"}')
                 self._send(200, json.dumps(body).encode())
@@ -88,15 +93,17 @@ class FakeVLMServer:
                 if fault == "hang":
                     time.sleep(server.hang_s)
                 if fault == "500":
-                    return self._send(500, b'{"error": "injected"}')
+                    return self._send(500, b'{"error": {"message": "injected: engine dead", "code": 500}}')
                 if fault == "429":
                     return self._send(429, b'{"error": "slow down"}', {"Retry-After": server.retry_after})
                 content = server.answer_fn(body)
-                if fault == "malformed":
+                finish = "stop"
+                if fault in ("malformed", "length"):
                     content = content[: len(content) // 2]
+                    finish = "length" if fault == "length" else finish
                 elif fault == "wrong_material":
                     content = json.dumps({**json.loads(content), "material": "unobtainium"})
-                payload = self._payload(content)
+                payload = self._payload(content, finish)
                 if fault == "truncated":
                     self.send_response(200)
                     self.send_header("Content-Type", "application/json")
@@ -108,11 +115,12 @@ class FakeVLMServer:
                     return
                 self._send(200, payload)
 
-            def _payload(self, content: str) -> bytes:
+            def _payload(self, content: str, finish: str = "stop") -> bytes:
                 if self.path.startswith("/api/chat"):
-                    return json.dumps({"message": {"role": "assistant", "content": content},
+                    return json.dumps({"message": {"role": "assistant", "content": content}, "done_reason": finish,
                                        "prompt_eval_count": 100, "eval_count": 20, "done": True}).encode()
-                return json.dumps({"choices": [{"index": 0, "message": {"role": "assistant", "content": content}}],
+                return json.dumps({"choices": [{"index": 0, "message": {"role": "assistant", "content": content},
+                                                "finish_reason": finish}],
                                    "usage": {"prompt_tokens": 100, "completion_tokens": 20}}).encode()
 
             def _send(self, code: int, payload: bytes, headers: dict[str, str] | None = None):

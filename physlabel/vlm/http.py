@@ -1,11 +1,14 @@
 """OpenAI-compatible chat completions over HTTP, with each server's structured-output dialect.
 
-Dialects (facts: docs/query.md):
-- `openai` / `vllm`: /v1/chat/completions, response_format json_schema (strict);
-- `llamacpp` (llama-server): /v1/chat/completions, response_format json_schema {schema};
-- `llama-cpp-python`: /v1/chat/completions, response_format json_object + schema, and no
-  integer min/max in the schema (it does not enforce them);
+Dialects (facts: docs/query.md). Where the server can, the answer is constrained to its
+compact JSON form (vlm/constrain.py), which leaves no whitespace for a model to loop on:
+- `vllm`: /v1/chat/completions with `structured_outputs: {regex}` (`guided_regex` before
+  vLLM 0.10.2);
+- `llamacpp` (llama-server) and `llama-cpp-python`: /v1/chat/completions with a GBNF
+  `grammar`;
+- `openai`: response_format json_schema (strict), which OpenAI's own API decodes compactly;
 - `ollama`: native /api/chat with `format: SCHEMA` and images as base64 strings.
+max_tokens is sized from the schema (the longest compact answer) unless given.
 Retries with exponential backoff and full jitter on connection errors, timeouts, truncated
 or non-JSON bodies, 5xx and 429 (Retry-After honoured); a shared requests-per-second cap.
 The API key comes from an environment variable and is never logged, stored or cached.
@@ -17,6 +20,7 @@ import email.utils
 import logging
 import os
 import random
+import re
 import threading
 import time
 from typing import Any
@@ -27,6 +31,7 @@ from urllib3.exceptions import HTTPError as TransportError, NewConnectionError, 
 
 from physlabel.errors import ServiceUnavailable, UserError
 from physlabel.vlm.base import Completion, VLMError, VLMRequest
+from physlabel.vlm.constrain import compact_regex, gbnf, token_budget
 
 log = logging.getLogger(__name__)
 DIALECTS = ("openai", "vllm", "llamacpp", "llama-cpp-python", "ollama")
@@ -75,7 +80,7 @@ class HttpBackend:
     def __init__(self, *, url: str, model: str, dialect: str = "openai", api_key_env: str = DEFAULT_KEY_ENV,
                  concurrency: int = 8, connect_timeout: float = 10.0, read_timeout: float = 120.0,
                  max_retries: int = 4, backoff_base: float = 0.5, backoff_max: float = 30.0,
-                 rps: float | None = None, max_tokens: int = 256, temperature: float = 0.0, **_: Any):
+                 rps: float | None = None, max_tokens: int | None = None, temperature: float = 0.0, **_: Any):
         if dialect not in DIALECTS:
             raise UserError(f"unknown server dialect {dialect!r} (choose from {', '.join(DIALECTS)})")
         if not url or not url.startswith(("http://", "https://")):
@@ -94,6 +99,7 @@ class HttpBackend:
         self._http: urllib3.PoolManager | None = None
         self._http_lock = threading.Lock()
         self._refusals = 0  # consecutive calls that ended refused (no server listening)
+        self._vllm_legacy: bool | None = None  # vLLM before 0.10.2 knows guided_regex only
 
     def params(self) -> dict[str, Any]:
         return {"dialect": self.dialect, "temperature": self.temperature, "max_tokens": self.max_tokens}
@@ -167,39 +173,79 @@ class HttpBackend:
         return headers
 
     # --- payloads per dialect -------------------------------------------------------------
+    def _budget(self, schema: dict[str, Any]) -> int:
+        """max_tokens: as given, else the longest compact answer the schema allows."""
+        if self.max_tokens is not None:
+            return self.max_tokens
+        try:
+            return token_budget(schema)
+        except (ValueError, KeyError):
+            return 256
+
+    def _constraint(self, req: VLMRequest) -> dict[str, Any]:
+        """The request fields that constrain the answer to its compact JSON form where the
+        server can (no free whitespace to loop on), else its JSON schema."""
+        schema = req.schema
+        try:
+            if self.dialect == "vllm":
+                regex = compact_regex(schema)
+                return {"guided_regex": regex} if self._is_legacy_vllm() else {"structured_outputs": {"regex": regex}}
+            if self.dialect in ("llamacpp", "llama-cpp-python"):
+                return {"grammar": gbnf(schema)}  # alone: llama-server refuses a grammar beside a schema
+        except (ValueError, KeyError):
+            pass  # a schema outside the compact subset keeps the server's JSON-schema mode
+        if self.dialect == "llama-cpp-python":
+            return {"response_format": {"type": "json_object", "schema": _without_integer_bounds(schema)}}
+        if self.dialect == "llamacpp":
+            return {"response_format": {"type": "json_schema", "json_schema": {"schema": schema}}}
+        return {"response_format": {"type": "json_schema", "json_schema": {"name": req.task, "strict": True,
+                                                                            "schema": schema}}}
+
+    def _is_legacy_vllm(self) -> bool:
+        """vLLM took `structured_outputs` in 0.10.2 and dropped `guided_regex` in 0.12: ask
+        the server's /version once (an unknown version gets the current field)."""
+        if self._vllm_legacy is None:
+            legacy = False
+            try:
+                resp = self._pool().request("GET", f"{self.base_url}/version", headers=self._headers())
+                if resp.status == 200:
+                    numbers = [int(x) for x in re.findall(r"\d+", str(json.loads(resp.data).get("version", "")))[:3]]
+                    legacy = bool(numbers) and tuple(numbers + [0, 0])[:3] < (0, 10, 2)
+            except (TransportError, ValueError, AttributeError):
+                pass
+            self._vllm_legacy = legacy
+        return self._vllm_legacy
+
     def _endpoint_and_payload(self, req: VLMRequest) -> tuple[str, dict[str, Any]]:
         images = [base64.b64encode(img).decode("ascii") for img in req.images]
-        schema = req.schema
-        if self.dialect == "ollama":
+        budget = self._budget(req.schema)
+        if self.dialect == "ollama":  # Ollama takes a JSON schema and nothing finer
             return f"{self.base_url}/api/chat", {
-                "model": self.model, "stream": False, "format": schema,
+                "model": self.model, "stream": False, "format": req.schema,
                 "messages": [{"role": "user", "content": req.prompt, "images": images}],
-                "options": {"temperature": self.temperature, "num_predict": self.max_tokens},
+                "options": {"temperature": self.temperature, "num_predict": budget},
             }
-        if self.dialect == "llama-cpp-python":
-            response_format = {"type": "json_object", "schema": _without_integer_bounds(schema)}
-        elif self.dialect == "llamacpp":
-            response_format = {"type": "json_schema", "json_schema": {"schema": schema}}
-        else:
-            response_format = {"type": "json_schema", "json_schema": {"name": req.task, "strict": True, "schema": schema}}
         content: list[dict[str, Any]] = [{"type": "text", "text": req.prompt}]
         content += [{"type": "image_url", "image_url": {"url": f"data:{req.mime};base64,{b64}"}} for b64 in images]
         return f"{self.base_url}/v1/chat/completions", {
-            "model": self.model, "temperature": self.temperature, "max_tokens": self.max_tokens,
-            "messages": [{"role": "user", "content": content}], "response_format": response_format,
+            "model": self.model, "temperature": self.temperature, "max_tokens": budget,
+            "messages": [{"role": "user", "content": content}], **self._constraint(req),
         }
 
-    def _parse(self, body: dict[str, Any]) -> tuple[str, dict[str, int]]:
+    def _parse(self, body: dict[str, Any]) -> tuple[str, dict[str, int], str | None]:
         if self.dialect == "ollama":
             text = body["message"]["content"]
             usage = {"prompt_tokens": int(body.get("prompt_eval_count", 0)), "completion_tokens": int(body.get("eval_count", 0))}
+            finish = body.get("done_reason")
         else:
-            text = body["choices"][0]["message"]["content"]
+            choice = body["choices"][0]
+            text = choice["message"]["content"]
             u = body.get("usage") or {}
             usage = {"prompt_tokens": int(u.get("prompt_tokens", 0)), "completion_tokens": int(u.get("completion_tokens", 0))}
+            finish = choice.get("finish_reason")
         if not isinstance(text, str):
             raise TypeError("message content is not text")
-        return text, usage
+        return text, usage, finish if isinstance(finish, str) else None
 
     # --- the call with retries ------------------------------------------------------------
     def complete(self, request: VLMRequest) -> Completion:
@@ -214,21 +260,21 @@ class HttpBackend:
                 resp = self._pool().request("POST", url, body=body, headers=self._headers())
                 status = resp.status
                 if status == 429:
-                    last_kind, last_msg = "http_429", "rate limited (HTTP 429)"
+                    last_kind, last_msg = "http_429", f"rate limited (HTTP 429{server_message(resp.data)})"
                     wait = retry_after_seconds(resp.headers.get("Retry-After"))
                 elif status >= 500:
-                    last_kind, last_msg = "http_5xx", f"server error (HTTP {status})"
+                    last_kind, last_msg = "http_5xx", f"server error (HTTP {status}{server_message(resp.data)})"
                 elif status >= 400:
-                    snippet = resp.data[:200].decode("utf-8", "replace")
-                    raise VLMError("http_4xx", f"request refused (HTTP {status}): {snippet}", attempt)
+                    raise VLMError("http_4xx", f"request refused (HTTP {status}{server_message(resp.data)})", attempt)
                 else:
                     try:
-                        text, usage = self._parse(json.loads(resp.data))
+                        text, usage, finish = self._parse(json.loads(resp.data))
                     except (ValueError, KeyError, IndexError, TypeError) as exc:
                         last_kind, last_msg = "bad_response", f"unusable response body ({type(exc).__name__})"
                     else:
                         self._count_refusal(False)
-                        return Completion(text=text, usage=usage, latency_s=time.perf_counter() - start, attempts=attempt)
+                        return Completion(text=text, usage=usage, latency_s=time.perf_counter() - start, attempts=attempt,
+                                          finish_reason=finish)
             except NewConnectionError:  # before TimeoutError: urllib3 2 makes it a ConnectTimeoutError
                 last_kind, last_msg = "connection_refused", "connection refused (no server listening)"
             except TransportTimeout:
@@ -243,6 +289,18 @@ class HttpBackend:
             time.sleep(min(wait, self.backoff_max))
         self._count_refusal(last_kind == "connection_refused")
         raise VLMError(last_kind, f"{last_msg}; gave up after {self.max_retries + 1} attempts", self.max_retries + 1)
+
+
+def server_message(body: bytes) -> str:
+    """': <the server's own error message>' from an error body, or '' when it gave none."""
+    try:
+        obj = json.loads(body)
+        error = obj.get("error", obj) if isinstance(obj, dict) else obj
+        message = error.get("message") or error.get("detail") if isinstance(error, dict) else error
+    except (ValueError, AttributeError):
+        message = body[:200].decode("utf-8", "replace")
+    text = " ".join(str(message or "").split())[:200]
+    return f": {text}" if text else ""
 
 
 def _without_integer_bounds(schema: Any) -> Any:
