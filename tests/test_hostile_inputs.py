@@ -331,6 +331,7 @@ def _listings(src: Path) -> Path:
     ("random", "cannot be read or decompressed"),
     ("truncated", "cannot be read or decompressed"),
     ("link", "escapes its folder"),
+    ("folder_link", "escapes its folder"),
 ])
 def test_abo_listings_that_cannot_be_read_stop_the_ingest(tmp_path, cli_run, damage, needle):
     src, out = _abo_source(tmp_path)
@@ -340,6 +341,9 @@ def test_abo_listings_that_cannot_be_read_stop_the_ingest(tmp_path, cli_run, dam
         path.write_bytes(os.urandom(400))
     elif damage == "truncated":
         path.write_bytes(data[: len(data) // 2])
+    elif damage == "folder_link":  # the default listings folder, linked out of the source
+        os.rename(src / "listings", out / "listings")
+        _link(src / "listings", out / "listings")
     else:
         (out / "listings_0.json.gz").write_bytes(data)
         _link(path, out / "listings_0.json.gz")

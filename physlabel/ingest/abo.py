@@ -42,15 +42,16 @@ def weight_to_kg(item_weight) -> float | None:
     return None
 
 
-def read_listing_masses(listings_dir: Path) -> dict[str, float]:
-    """item_id -> kg from every listings_*.json.gz (gzip JSON Lines) in the folder. Lines
-    that are not JSON records are skipped and counted (one warning per file); a file that
-    cannot be opened or decompressed stops the ingest (UserError naming it)."""
+def read_listing_masses(listings_dir: Path, root: Path | None = None) -> dict[str, float]:
+    """item_id -> kg from every listings_*.json.gz (gzip JSON Lines) in the folder, each of
+    which must lie inside `root` (default: the folder). Lines that are not JSON records are
+    skipped and counted (one warning per file); a file that cannot be opened or decompressed
+    stops the ingest (UserError naming it)."""
     masses: dict[str, float] = {}
     for path in sorted(Path(listings_dir).glob("listings_*.json.gz")):
         skipped = 0
         try:
-            with open_inside(listings_dir, path) as raw, gzip.GzipFile(fileobj=raw) as f:
+            with open_inside(root or listings_dir, path) as raw, gzip.GzipFile(fileobj=raw) as f:
                 for line in f:
                     try:
                         rec = json.loads(line.decode("utf-8"))
@@ -93,7 +94,9 @@ class AboLayout:
 
     def masses(self) -> dict[str, float]:
         if self._masses is None:
-            self._masses = read_listing_masses(self.listings) if self.listings.is_dir() else {}
+            # the default folder is part of the source and must stay inside it; --listings is the user's choice
+            root = self.src if self.listings == self.src / "listings" / "metadata" else self.listings
+            self._masses = read_listing_masses(self.listings, root) if self.listings.is_dir() else {}
         return self._masses
 
     def splits(self) -> dict[str, str]:
