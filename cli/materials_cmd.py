@@ -8,11 +8,13 @@ import click
 from physlabel.material_table import load_table
 from physlabel.physics import YOUNGS_MODES, part_physics
 
+from physlabel.cli.common import json_option
+
 
 @click.command("materials")
 @click.option("--table", "table_path", type=click.Path(dir_okay=False), default=None,
               help="A user material table (TOML) that replaces or extends the bundled one.")
-@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@json_option()
 def materials(table_path: str | None, as_json: bool) -> None:
     """Show the material vocabulary: ranges, sources and the values painted at typical Shore.
 

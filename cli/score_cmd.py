@@ -8,6 +8,8 @@ import click
 from physlabel.score import score as score_ws
 from physlabel.workspace import Workspace
 
+from physlabel.cli.common import json_option
+
 
 def _fmt(value) -> str:
     return "-" if value is None else f"{value:.4g}" if isinstance(value, float) else str(value)
@@ -15,7 +17,7 @@ def _fmt(value) -> str:
 
 @click.command("score")
 @click.argument("ws", type=click.Path(file_okay=False))
-@click.option("--json", "as_json", is_flag=True, help="Machine-readable output (keys: docs/scoring.md).")
+@json_option(help="Machine-readable output (keys: docs/scoring.md).")
 def score(ws, as_json):
     """Score the workspace against its ground truth: segmentation, raw and refined
     material accuracy, and per-property errors (ADE, ALDE, APE, MnRE) of the shards."""
