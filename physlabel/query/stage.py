@@ -195,6 +195,8 @@ class QueryStage(VLMStage):
 
     def _answer(self, item: dict[str, Any], result: CallResult, vocabulary: list[str]) -> dict[str, Any]:
         base = {**item, "cached": result.cached, "latency_s": round(result.latency_s, 4), "attempts": result.attempts}
+        if result.finish_reason:
+            base["finish_reason"] = result.finish_reason
         if result.mock:
             base["mock"] = True
         if result.text is None:

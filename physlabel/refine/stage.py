@@ -99,7 +99,8 @@ class RefineStage(VLMStage):
         request = VLMRequest(images=[data], mime=mime, prompt=prompt, schema=schema,
                              task="refine", hints=self._hints(ws, object_id, views, raw))
         result = client.ask(request, lambda text: parse_corrections(text, comp.tags, parts_of, vocabulary)[0] is not None)
-        info: dict[str, Any] = {"cached": result.cached, "attempts": result.attempts, "latency_s": round(result.latency_s, 4)}
+        info: dict[str, Any] = {"cached": result.cached, "attempts": result.attempts, "latency_s": round(result.latency_s, 4),
+                                "finish_reason": result.finish_reason}
         if result.text is None:
             return {}, {**info, "status": "failed", "error_kind": result.error_kind, "reason": result.error}
         good, dropped = parse_corrections(result.text, comp.tags, parts_of, vocabulary)
