@@ -24,6 +24,7 @@ COMMANDS = [
     ("run_cmd", "run"),
     ("status_cmd", "status"),
     ("score_cmd", "score"),
+    ("review_cmd", "review"),
     ("materials_cmd", "materials"),
     ("train_cmd", "train"),
     ("predict_cmd", "predict"),

@@ -21,6 +21,12 @@ def rasterize_options(f):
                      help="Young's modulus: report = from the Shore reading, clipped to the material's E range, "
                           "for every material (the PhysVGGT report); table = the material table's e_from per "
                           "material (typical E for metals, glass, ceramic, stone, wood, paper). docs/physics.md")(f)
+    f = click.option("--license", default=None, metavar="ID",
+                     help="License written into the dataset card (an SPDX id such as cc-by-4.0, or other); "
+                          "unset by default, and the card says so.")(f)
+    f = click.option("--color-column", is_flag=True,
+                     help="Add label_color: the labels rendered in material colours, for dataset viewers "
+                          "(off by default: one more PNG encode per view).")(f)
     return f
 
 
@@ -29,14 +35,15 @@ def rasterize_options(f):
 @rasterize_options
 @force_option
 @quiet_option
-def rasterize(ws, labels, shard_size, youngs, force, quiet):
+def rasterize(ws, labels, shard_size, youngs, license, color_column, force, quiet):
     """Paint physical values into per-view maps and write Parquet shards to WS/shards/.
 
     Per part: material-table lookup (density, Poisson ratio, friction), Shore -> Young's
     modulus clipped to the material's range, Lame and bulk moduli. Parts without an
     accepted label are invalid (NaN), never zero. Only missing or stale shards are written.
     """
-    report = rasterize_ws(Workspace.open(ws), RasterizeConfig(labels=labels, shard_size=shard_size, youngs=youngs),
-                          force=force, progress=not quiet)
+    config = RasterizeConfig(labels=labels, shard_size=shard_size, youngs=youngs, license=license,
+                             color_column=color_column)
+    report = rasterize_ws(Workspace.open(ws), config, force=force, progress=not quiet)
     click.echo(f"shards: {Workspace.open(ws).root / 'shards' / 'data'}")
     finish(report)

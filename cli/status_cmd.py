@@ -39,6 +39,14 @@ def status(ws, as_json, reasons):
                 click.echo(f"      ... {len(entries) - reasons} more {state}")
         if s["view_failures"]:
             click.echo(f"      ({s['view_failures']} views failed inside finished objects)")
+    human = result["human"]
+    if human["corrections"]:
+        click.echo(f"  {'human':<10} {human['current']:>5} corrections in force ({human['objects']} objects)"
+                   + (f"  {human['stale']:>5} stale" if human["stale"] else ""))
+        for object_id, reason in list(human["stale_details"].items())[:reasons]:
+            click.echo(f"      stale {object_id}: {reason}")
+        if len(human["stale_details"]) > reasons:
+            click.echo(f"      ... {len(human['stale_details']) - reasons} more stale")
     if result["pipeline"]:
         p = result["pipeline"]
         click.echo(f"pipeline configuration (physlabel run, {p.get('written', '?')}"

@@ -2,6 +2,8 @@
 
 Label sources, in the order `auto` tries them: `refined` (refine.json), `raw` (accepted
 query answers), and on request `gt` (the source's ground truth, with its own part maps).
+Over any model source, a person's corrections (`human`, review.json, physlabel.review)
+win where they still apply (`part_labels(..., human=True)`, as rasterize asks).
 Record formats: docs/workspace.md.
 """
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 
 from physlabel.errors import ItemError
 from physlabel.imageio import load_mask, read_label_png
+from physlabel.review.corrections import HUMAN, current_corrections
 from physlabel.workspace import Workspace
 
 LABEL_SOURCES = ("auto", "refined", "raw", "gt")
@@ -25,7 +28,7 @@ class PartLabel:
     material: str
     shore: float | None  # reading 0-100 on shore_scale; None = the material's typical value
     shore_scale: str | None
-    source: str  # refined | raw | gt
+    source: str  # refined | raw | gt | human
 
 
 def shore_midpoint(answer: dict[str, Any]) -> float | None:
@@ -51,8 +54,9 @@ def resolve_source(ws: Workspace, object_id: str, source: str) -> str:
 
 
 def usable_label_count(ws: Workspace, object_id: str, source: str) -> int:
-    """Parts with a label the shards can use (accepted answer, refined label or ground truth)."""
-    return len(part_labels(ws, object_id, source))
+    """Parts with a label the shards can use (accepted answer, refined label, human
+    correction or ground truth)."""
+    return len(part_labels(ws, object_id, source, human=True))
 
 
 def upstream_stages(source: str) -> tuple[str, ...]:
@@ -60,8 +64,17 @@ def upstream_stages(source: str) -> tuple[str, ...]:
             "gt": ("ingest",)}[source]
 
 
-def part_labels(ws: Workspace, object_id: str, source: str) -> dict[tuple[str, int], PartLabel]:
-    """(view, part id) -> label, for one concrete source."""
+def part_labels(ws: Workspace, object_id: str, source: str, *, human: bool = False) -> dict[tuple[str, int], PartLabel]:
+    """(view, part id) -> label, for one concrete source; with `human`, a person's current
+    corrections replace the model's labels (never the ground truth's, which is not a guess)."""
+    labels = _source_labels(ws, object_id, source)
+    if human and source != "gt":
+        for key, c in current_corrections(ws, object_id).items():
+            labels[key] = PartLabel(c.material, (c.shore_min + c.shore_max) / 2.0, c.shore_scale, HUMAN)
+    return labels
+
+
+def _source_labels(ws: Workspace, object_id: str, source: str) -> dict[tuple[str, int], PartLabel]:
     if source == "gt":
         gt = (ws.object_record(object_id).get("gt") or {}).get("parts")
         if gt is None:

@@ -55,6 +55,53 @@ SCHEMA_FIELDS = [
     ("c2w", pa.list_(pa.float64()), None),
     ("mass_kg", pa.float64(), None),
 ]
+# Optional (rasterize --color-column): the labels rendered in material colours, so a dataset
+# viewer shows something legible instead of the near-black index PNG. Off by default: one
+# more PNG encode per view.
+COLOR_FIELD = ("label_color", _IMAGE, {"_type": "Image"})
+
+# What every column holds, for the dataset card (docs/shards.md has the same table).
+COLUMNS = {
+    "image": "the view's original encoded image (PNG or JPEG)",
+    "object_id": "object identifier", "view": "view name within the object", "split": "train, validation or test",
+    "width": "image width, pixels", "height": "image height, pixels",
+    "label_index": "PNG of palette indices (uint8, or uint16 above 255 entries); 0 = background",
+    "label_color": "the labels rendered as RGB: each part in its material's colour, unlabelled foreground grey, "
+                   "background black (only with `rasterize --color-column`)",
+    "part_id": "per palette entry: the part id in the segmentation (-1 = background or unassigned)",
+    "material_id": "per entry: material id in the table below (-1 = no label)",
+    "material": "per entry: material name (null = no label)",
+    "label_source": "per entry: where the label came from (see Label sources; null = no label)",
+    **{name: f"per entry: {unit}" for name, unit in PROPERTIES.items()},
+    "shore_scale": "per entry: `A` or `D`",
+    "K": "3x3 intrinsics, row-major (9 values), or null",
+    "c2w": "4x4 camera-to-world pose, row-major (16 values), OpenCV axes, metres, or null",
+    "mass_kg": "object mass in kg, or null",
+}
+LABEL_SOURCE_MEANING = {
+    "refined": "the cross-view vote after the composite correction (physlabel refine)",
+    "raw": "an accepted answer of the vision-language model for this view's part (physlabel query)",
+    "human": "a person's correction on the review page (physlabel review), winning over the model's labels",
+    "gt": "the source's ground truth",
+}
+# Material colours (by material id, repeating past the list): distinct, readable on black and white.
+MATERIAL_COLOURS = [(230, 159, 0), (86, 180, 233), (0, 158, 115), (240, 228, 66), (0, 114, 178), (213, 94, 0),
+                    (204, 121, 167), (153, 102, 51), (128, 0, 128), (170, 255, 195), (255, 80, 80), (180, 180, 60),
+                    (0, 200, 200), (255, 160, 200), (120, 120, 255), (90, 160, 40)]
+UNLABELLED_RGB = (110, 110, 110)
+
+
+def material_rgb(material_id: int) -> tuple[int, int, int]:
+    return MATERIAL_COLOURS[material_id % len(MATERIAL_COLOURS)] if material_id >= 0 else UNLABELLED_RGB
+
+
+def color_png(index: np.ndarray, palette: Sequence["PaletteEntry"]) -> bytes:
+    """RGB PNG of one view's labels in material colours (background black)."""
+    lut = np.array([(0, 0, 0)] + [material_rgb(e.material_id) for e in palette[1:]], np.uint8)
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(lut[index], cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise ValueError("label colour encoding failed")
+    return buf.tobytes()
 
 
 def _hf_feature(arrow_type: pa.DataType, override: dict | None) -> dict:
@@ -66,11 +113,20 @@ def _hf_feature(arrow_type: pa.DataType, override: dict | None) -> dict:
     return {"dtype": names[arrow_type], "_type": "Value"}
 
 
-def arrow_schema() -> pa.Schema:
+def schema_fields(color: bool = False) -> list[tuple]:
+    """The columns, with the colour-rendered labels after `label_index` when asked."""
+    if not color:
+        return SCHEMA_FIELDS
+    at = [name for name, _, _ in SCHEMA_FIELDS].index("label_index") + 1
+    return [*SCHEMA_FIELDS[:at], COLOR_FIELD, *SCHEMA_FIELDS[at:]]
+
+
+def arrow_schema(color: bool = False) -> pa.Schema:
     """The shard schema, with the `huggingface` metadata that makes `datasets` decode images."""
-    features = {name: _hf_feature(t, hf) for name, t, hf in SCHEMA_FIELDS}
+    fields = schema_fields(color)
+    features = {name: _hf_feature(t, hf) for name, t, hf in fields}
     meta = {"huggingface": json.dumps({"info": {"features": features}})}
-    return pa.schema([pa.field(name, t) for name, t, _ in SCHEMA_FIELDS], metadata=meta)
+    return pa.schema([pa.field(name, t) for name, t, _ in fields], metadata=meta)
 
 
 @dataclass
@@ -87,8 +143,9 @@ class PaletteEntry:
 
 def make_row(*, object_id: str, view: str, split: str, image_bytes: bytes, image_name: str,
              index: np.ndarray, palette: Sequence[PaletteEntry], K: np.ndarray | None = None,
-             c2w: np.ndarray | None = None, mass_kg: float | None = None) -> dict[str, Any]:
-    """One shard row. `index` is H x W of palette indices, 0 = background."""
+             c2w: np.ndarray | None = None, mass_kg: float | None = None, color: bool = False) -> dict[str, Any]:
+    """One shard row. `index` is H x W of palette indices, 0 = background; `color` adds
+    `label_color` (the labels in material colours)."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, not {split!r}")
     h, w = index.shape
@@ -107,23 +164,26 @@ def make_row(*, object_id: str, view: str, split: str, image_bytes: bytes, image
     }
     for name in PROPERTIES:
         row[name] = [math.nan if e.values is None else float(e.values[name]) for e in palette]
+    if color:
+        row["label_color"] = {"bytes": color_png(index, palette), "path": f"{object_id}/{view}_color.png"}
     return row
 
 
 def write_shard(path: str | Path, rows: Iterable[dict[str, Any]], *, row_group_size: int = 128,
-                extra_metadata: dict[str, str] | None = None) -> int:
+                extra_metadata: dict[str, str] | None = None, color: bool = False) -> int:
     """Write rows to one Parquet file atomically (temp name, then rename). Returns the row count.
 
     Rows are written a row group at a time, so memory is bounded by `row_group_size`.
+    `color`: the rows carry `label_color` (make_row(color=True)).
     """
-    schema = arrow_schema()
+    schema = arrow_schema(color)
     if extra_metadata:
         schema = schema.with_metadata({**schema.metadata, **{k.encode(): v.encode() for k, v in extra_metadata.items()}})
     count = 0
     with atomic_path(path) as tmp:
         # Media bytes are already compressed (PNG/JPEG): storing them as they are is faster
         # and is the Hugging Face convention; zstd still shrinks the palette lists.
-        compression = {name: "none" if hf == {"_type": "Image"} else "zstd" for name, _, hf in SCHEMA_FIELDS}
+        compression = {name: "none" if hf == {"_type": "Image"} else "zstd" for name, _, hf in schema_fields(color)}
         # Page checksums: a flipped bit anywhere in the data is found on reading (open_shard),
         # not decoded into a wrong image or label.
         with pq.ParquetWriter(tmp, schema, compression=compression, use_dictionary=False,
@@ -201,15 +261,6 @@ def open_shard(path: str | Path) -> Shard:
     return shard
 
 
-def checked_shards(files: Iterable[str | Path]) -> list[Path]:
-    """The files, each opened once so that one with a damaged footer stops the command
-    (ShardError naming it) before any work starts."""
-    files = [Path(p) for p in files]
-    for path in files:
-        open_shard(path)
-    return files
-
-
 def iter_rows(paths: Iterable[str | Path], columns: list[str] | None = None,
               batch_size: int = 32) -> Iterator[dict[str, Any]]:
     """Stream rows from shard files (bounded memory: one batch at a time)."""
@@ -266,24 +317,57 @@ def decode_row(row: dict[str, Any], *, with_image: bool = True) -> dict[str, np.
     return out
 
 
+TASK_CATEGORIES = ("image-segmentation", "image-to-image")
+TAGS = ("physical-properties", "friction", "shore-hardness", "youngs-modulus", "density", "mass",
+        "pseudo-labels", "multi-view", "physlabel")
+
+
+def label_source_counts(data_dir: str | Path) -> dict[str, int]:
+    """Palette entries (labelled parts over all views) per label source in the shards."""
+    counts: dict[str, int] = {}
+    for path in shard_files(data_dir):
+        for entries in pq.read_table(path, columns=["label_source"]).column("label_source").to_pylist():
+            for source in entries:
+                if source is not None:
+                    counts[source] = counts.get(source, 0) + 1
+    return dict(sorted(counts.items()))
+
+
 def write_dataset_card(shards_dir: str | Path, *, counts: dict[str, dict[str, int]],
-                       materials: list[dict[str, Any]], source: str) -> None:
-    """README.md (dataset card) and dataset_info.json beside data/."""
+                       materials: list[dict[str, Any]], source: str, license: str | None = None,
+                       color: bool = False, labels: str = "auto") -> None:
+    """README.md (dataset card) and dataset_info.json beside data/. `source` names the
+    workspace (a name, never a local path: the card is meant to be published)."""
     from physlabel.fsutil import atomic_write_text
 
     shards_dir = Path(shards_dir)
+    used = label_source_counts(shards_dir / "data")
+    fields = schema_fields(color)
     info = {
         "description": "physlabel pseudo-label shards: one row per view, palette-encoded property maps",
         "source": source,
-        "features": json.loads(arrow_schema().metadata[b"huggingface"])["info"]["features"],
+        "license": license,
+        "task_categories": list(TASK_CATEGORIES),
+        "tags": list(TAGS),
+        "columns": {name: COLUMNS[name] for name, _, _ in fields},
+        "features": json.loads(arrow_schema(color).metadata[b"huggingface"])["info"]["features"],
         "units": PROPERTIES,
         "encoding": "label_index PNG of palette indices (0 = background); property lists hold one value per index; NaN = no accepted label",
+        "label_sources": {"setting": labels, "meaning": LABEL_SOURCE_MEANING, "entries": used},
         "splits": counts,
         "materials": materials,
     }
     atomic_write_text(shards_dir / "dataset_info.json", json.dumps(info, indent=2) + "\n")
+    licence_text = (f"License: `{license}` (set with `physlabel rasterize --license`)." if license else
+                    "License: **not set**. No license was given when these shards were written; set one with "
+                    "`physlabel rasterize WS --license ID` (an SPDX id such as `cc-by-4.0`, or `other`) after "
+                    "checking the terms of the source images.")
     lines = [
         "---",
+        *([f"license: {license}"] if license else []),
+        "pretty_name: physlabel physical-property pseudo-labels",
+        "task_categories:", *[f"- {t}" for t in TASK_CATEGORIES],
+        "tags:", *[f"- {t}" for t in TAGS],
         "configs:",
         "- config_name: default",
         "  data_files:",
@@ -291,11 +375,30 @@ def write_dataset_card(shards_dir: str | Path, *, counts: dict[str, dict[str, in
         "---",
         "# physlabel pseudo-label shards",
         "",
-        f"Source workspace: `{source}`. One row per view; written by `physlabel rasterize`.",
+        "Dense physical-property labels (friction, Shore hardness, Young's modulus, density, Poisson's",
+        "ratio, Lame and bulk moduli, object mass) for multi-view object images, one row per view,",
+        f"written by `physlabel rasterize` from the workspace `{source}`.",
+        "",
+        licence_text,
         "",
         "| split | objects | views | files |",
         "|---|---|---|---|",
         *[f"| {s} | {c.get('objects', 0)} | {c.get('rows', 0)} | {c.get('files', 0)} |" for s, c in counts.items()],
+        "",
+        "## Columns",
+        "",
+        "| column | meaning |",
+        "|---|---|",
+        *[f"| `{name}` | {COLUMNS[name]} |" for name, _, _ in fields],
+        "",
+        "## Label sources",
+        "",
+        f"Labels were taken with `--labels {labels}`; each palette entry's `label_source` says where its",
+        "label came from:",
+        "",
+        "| label_source | meaning | entries |",
+        "|---|---|---|",
+        *[f"| `{k}` | {v} | {used.get(k, 0)} |" for k, v in LABEL_SOURCE_MEANING.items()],
         "",
         "## Encoding",
         "",
@@ -304,12 +407,6 @@ def write_dataset_card(shards_dir: str | Path, *, counts: dict[str, dict[str, in
         "per index. A dense map is `np.asarray(row[prop], np.float32)[index]`; NaN marks",
         "foreground without an accepted label (invalid, never zero). `physlabel.shards.decode_row`",
         "does this for pyarrow and `datasets` rows.",
-        "",
-        "## Properties and units",
-        "",
-        *[f"- `{k}`: {v}" for k, v in PROPERTIES.items()],
-        "- `shore_scale`: `A` or `D` per entry; `material_id` / `material`: see below; `label_source`: refined, raw or gt",
-        "- `K` (9, row-major) and `c2w` (16, row-major, camera-to-world, OpenCV axes, metres); `mass_kg` (nullable)",
         "",
         "## Materials",
         "",

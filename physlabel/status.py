@@ -8,6 +8,9 @@ States (docs/workspace.md):
 - incomplete: a record was kept but part of it failed (e.g. refine's composite call);
 - blocked: an upstream stage is not done for this object (which one);
 - pending: upstream is done, this stage has not run on it yet.
+
+Beside the stages, `human` counts a person's corrections (physlabel review): those in force
+and those gone stale because the segmentation under them changed.
 """
 from __future__ import annotations
 
@@ -15,6 +18,7 @@ import collections
 from typing import Any
 
 from physlabel.lock import lock_holder
+from physlabel.review.corrections import human_summary
 from physlabel.stages.rasterize import RasterizeConfig, current_shard_objects
 from physlabel.workspace import STAGES, UPSTREAM, Workspace
 
@@ -85,7 +89,8 @@ def workspace_status(ws: Workspace) -> dict[str, Any]:
                                                           if per.get(o, (None,))[0] == FAILED))
         entry["view_failures"] = _view_failures(ws, stage, [o for o, (s, _) in per.items() if s == DONE])
         stages[stage] = entry
-    return {"objects": len(ids), "stages": stages, "lock": lock_holder(ws.root), "pipeline": ws.read_pipeline()}
+    return {"objects": len(ids), "stages": stages, "human": human_summary(ws, ids), "lock": lock_holder(ws.root),
+            "pipeline": ws.read_pipeline()}
 
 
 def _rasterize_states(ws: Workspace, ids: list[str], failures: dict[str, dict], states: dict) -> dict[str, tuple[str, str]]:

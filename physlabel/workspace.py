@@ -5,6 +5,7 @@
     WS/objects/<id>/object.json   ingest record (views, cameras, mass, split, ground truth)
     WS/objects/<id>/<stage>.json  a stage's record for the object: its completion marker,
                                   written last, after the stage's files
+    WS/objects/<id>/review.json   a person's corrections (physlabel review); no stage rewrites it
     WS/failures/<stage>/<id>.json why a stage failed on an object, and the kind of failure
                                   (cleared on success)
     WS/reports/<stage>.json       the last run's configuration and counters

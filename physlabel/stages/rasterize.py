@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +29,7 @@ from physlabel.labels import (LABEL_SOURCES, PartLabel, part_labels, resolve_sou
 from physlabel.holdout import shard_metadata, workspace_holdout
 from physlabel.material_table import MaterialTable
 from physlabel.physics import YOUNGS_MODES, part_physics
+from physlabel.review.corrections import corrections_state
 from physlabel.shards import PROPERTIES, SPLITS, PaletteEntry, make_row, shard_files, shard_name, write_dataset_card, write_shard
 from physlabel.stages.report import FAILED, ITEM, SKIPPED, WAITING, Outcome, StageReport
 from physlabel.stages.runner import run_item
@@ -36,6 +38,7 @@ from physlabel.workspace import Workspace
 log = logging.getLogger(__name__)
 FINGERPRINT_KEY = "physlabel_fingerprint"
 NO_USABLE_LABEL = "no usable label"
+_LICENSE_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9.+-]{0,63}$")  # an SPDX id or a Hub license name
 
 
 @dataclass(frozen=True)
@@ -44,8 +47,12 @@ class RasterizeConfig:
     shard_size: int = 1000  # rows (views) per file
     row_group_size: int = 128
     youngs: str = "report"  # report: Shore -> E clipped, every material; table: the table's e_from (docs/physics.md)
+    color_column: bool = False  # label_color: the labels in material colours (costs a PNG encode per view)
+    license: str | None = None  # the dataset card's license (cannot change a shard, so not in its fingerprint)
 
     def __post_init__(self):
+        if self.license is not None and not _LICENSE_RE.match(self.license):
+            raise UserError(f"--license {self.license!r} is not a license id (e.g. cc-by-4.0, apache-2.0, other)")
         if self.labels not in LABEL_SOURCES:
             raise UserError(f"--labels must be one of {', '.join(LABEL_SOURCES)}")
         if self.youngs not in YOUNGS_MODES:
@@ -96,9 +103,10 @@ def paint_view(fg: np.ndarray, parts: np.ndarray, labels: dict[int, PartLabel],
     return index, palette
 
 
-def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCache) -> list[dict[str, Any]]:
+def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCache,
+                 color: bool = False) -> list[dict[str, Any]]:
     record = ws.object_record(object_id)
-    labels = part_labels(ws, object_id, source)
+    labels = part_labels(ws, object_id, source, human=True)  # a person's corrections win
     rows, skipped = [], []
     for view in record["views"]:
         try:
@@ -112,7 +120,7 @@ def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCac
         rows.append(make_row(
             object_id=object_id, view=view["name"], split=record["split"], image_bytes=image_path.read_bytes(),
             image_name=f"{object_id}/{image_path.name}", index=index, palette=palette,
-            K=view.get("K"), c2w=view.get("c2w"), mass_kg=record.get("mass_kg")))
+            K=view.get("K"), c2w=view.get("c2w"), mass_kg=record.get("mass_kg"), color=color))
     if not rows:
         raise ItemError(f"no view can be rasterized ({skipped[0] if skipped else 'no views'})")
     return rows
@@ -120,6 +128,8 @@ def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCac
 
 def _object_fingerprint(ws: Workspace, object_id: str, source: str) -> str:
     parts = [object_id, source] + [f"{s}:{ws.record_fingerprint(s, object_id)}" for s in upstream_stages(source)]
+    if source != "gt" and (human := corrections_state(ws, object_id)) is not None:  # only when there are any,
+        parts.append(f"review:{human}")  # so older shards stay current
     return "|".join(parts)
 
 
@@ -155,7 +165,8 @@ def plan_shards(ws: Workspace, config: RasterizeConfig) -> tuple[dict[str, Any],
                 groups.append([obj])
         for i, group in enumerate(groups):
             fp = hashlib.sha1(json.dumps([__version__, table_hash, config.labels, config.youngs, holdout_meta,
-                                          [g[2] for g in group]]).encode()).hexdigest()
+                                          [g[2] for g in group]] + (["color"] if config.color_column else [])
+                                         ).encode()).hexdigest()
             shards.append({"file": shard_name(split, i, len(groups)), "split": split,
                            "objects": [g[0] for g in group], "rows": sum(g[1] for g in group), "fingerprint": fp})
     return {"labels": config.labels, "shard_size": config.shard_size, "shards": shards}, excluded
@@ -204,7 +215,7 @@ def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress:
                 bar.update(shard["rows"])
             else:
                 written = write_shard(path, _shard_rows(ws, shard, config, physics, report, bar),
-                                      row_group_size=config.row_group_size,
+                                      row_group_size=config.row_group_size, color=config.color_column,
                                       extra_metadata={FINGERPRINT_KEY: shard["fingerprint"],
                                                       **shard_metadata(workspace_holdout(ws.info))})
             c = counts[shard["split"]]
@@ -218,7 +229,9 @@ def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress:
         if stale.name not in keep:  # from an earlier plan (other shard count or split)
             stale.unlink()
     write_dataset_card(ws.root / "shards", counts={s: c for s, c in counts.items() if c["files"]},
-                       materials=[{"id": m.id, "name": m.name} for m in ws.materials], source=str(ws.root))
+                       materials=[{"id": m.id, "name": m.name} for m in ws.materials],
+                       source=ws.root.resolve().name, license=config.license, color=config.color_column,
+                       labels=config.labels)  # the workspace's name: a published card holds no local path
     report.seconds = time.perf_counter() - start
     ws.write_report("rasterize", {**report.as_dict(), "config": vars(config), "version": __version__,
                                   "splits": counts, "excluded": excluded})
@@ -229,7 +242,8 @@ def _shard_rows(ws: Workspace, shard: dict[str, Any], config: RasterizeConfig, p
                 report: StageReport, bar: tqdm) -> Iterator[dict[str, Any]]:
     for object_id in shard["objects"]:
         outcome, rows = run_item(ws, "rasterize", object_id,
-                                 lambda: _object_rows(ws, object_id, resolve_source(ws, object_id, config.labels), physics))
+                                 lambda: _object_rows(ws, object_id, resolve_source(ws, object_id, config.labels), physics,
+                                                      config.color_column))
         report.add(outcome)
         if outcome.status != FAILED:  # a failed object is left out of the shard; the others go on
             bar.update(len(rows))
