@@ -13,8 +13,10 @@ from physlabel.cli.common import quiet_option
 @click.option("--size", default=256, show_default=True, type=click.IntRange(32), help="Image width and height in pixels.")
 @click.option("--seed", default=0, show_default=True, type=int,
               help="Random seed; the same seed and options give byte-identical files.")
-@click.option("--background", default="plain", show_default=True, metavar="plain|gradient|clutter",
-              help="Backdrop: near-uniform light, a light gradient, or a gradient with soft pale shapes.")
+@click.option("--background", default="plain", show_default=True, metavar="plain|gradient|clutter|photo",
+              help="Backdrop: near-uniform light, a light gradient, a gradient with soft pale shapes, or "
+                   "photo: the object in a room (textured floor and walls, other objects, several lights, "
+                   "shadows, blur, noise, JPEG; no alpha, scene depth; the object's depth in gt/depth/).")
 @click.option("--preview", is_flag=True, help="Also write OUT/preview.png, a contact sheet of the first objects.")
 @quiet_option
 def synth(out: str, objects: int, views: int, size: int, seed: int, background: str, preview: bool, quiet: bool) -> None:

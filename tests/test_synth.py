@@ -276,8 +276,46 @@ def test_cli_synth(tmp_path):
     for bad in (["--size", "3"], ["--objects", "0"], ["--background", "dark"]):
         res = runner.invoke(cli, ["synth", str(tmp_path / "bad"), *bad])
         # A UserError: raised through the group, or already turned into one line + exit 2.
-        one_line = res.exit_code == 2 and "error" in res.output and "Traceback" not in res.output
+        one_line = res.exit_code == 2 and "error" in res.output.lower() and "Traceback" not in res.output
         assert isinstance(res.exception, UserError) or one_line, (bad, res.output)
         assert not (tmp_path / "bad").exists()
     res = runner.invoke(cli, ["synth", "--help"])
     assert res.exit_code == 0 and "--background" in res.output and "--preview" in res.output
+
+
+def test_photo_style_keeps_the_ground_truth_and_hides_it_from_the_photos(tmp_path):
+    """`--background photo`: the same objects and cameras as the plain corpus, photographed
+    in a room: JPEG without alpha or masks, scene depth everywhere, the object's own depth
+    and part ids (occluded pixels removed) in gt/ only."""
+    opts = dict(objects=2, views=3, size=64, seed=5, progress=False)
+    plain, photo, again = tmp_path / "plain", tmp_path / "photo", tmp_path / "again"
+    synthesize(plain, **opts)
+    synthesize(photo, background="photo", **opts)
+    synthesize(again, background="photo", **opts)
+    files = lambda root: {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}  # noqa: E731
+    assert files(photo) == files(again)
+    for obj in _objects(photo):
+        ref = plain / obj.name
+        assert (obj / "gt" / "parts.json").read_bytes() == (ref / "gt" / "parts.json").read_bytes()
+        assert (obj / "meta.json").read_bytes() == (ref / "meta.json").read_bytes()
+        assert (obj / "cameras.json").read_bytes() == (ref / "cameras.json").read_bytes()
+        assert not (obj / "masks").exists() and not list(obj.glob("*.png"))
+        for view in ("000", "001", "002"):
+            with Image.open(obj / f"{view}.jpg") as im:
+                assert im.format == "JPEG" and im.mode == "RGB"
+                rgb = np.asarray(im)
+            parts = np.asarray(Image.open(obj / "gt" / "parts" / f"{view}.png"))
+            ref_parts = np.asarray(Image.open(ref / "gt" / "parts" / f"{view}.png"))
+            obj_depth = np.load(obj / "gt" / "depth" / f"{view}.npy")
+            scene = np.load(obj / "depth" / f"{view}.npy")
+            seen = parts > 0
+            # occluders only hide the object: what is visible has the plain corpus's part ids
+            assert seen.any() and not (seen & (ref_parts == 0)).any()
+            assert np.array_equal(parts[seen], ref_parts[seen])
+            assert np.array_equal(obj_depth > 0, seen)
+            assert np.array_equal(obj_depth[seen], np.load(ref / "depth" / f"{view}.npy")[seen])
+            assert np.all(np.isfinite(scene)) and (scene > 0).all()  # the room has depth too
+            assert np.array_equal(scene[seen], obj_depth[seen])
+            assert rgb[~seen].std() > 12  # a textured room, not a backdrop
+        extra = json.loads((obj / "gt" / "synth.json").read_text())
+        assert extra["background"] == "photo" and len(extra["photo"]["lights"]) >= 2

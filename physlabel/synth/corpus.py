@@ -23,12 +23,13 @@ from physlabel.material_table import MaterialTable, load_table
 from physlabel.synth.appearance import background as make_background
 from physlabel.synth.appearance import sample_look
 from physlabel.synth.cameras import sample_cameras
+from physlabel.synth.photo import make_scene, render_photo
 from physlabel.synth.render import render_view, texture_frame
 from physlabel.synth.templates import ObjectSpec, make_object
 
 log = logging.getLogger(__name__)
 
-BACKGROUNDS = ("plain", "gradient", "clutter")
+BACKGROUNDS = ("plain", "gradient", "clutter", "photo")
 SPLITS = ((0.70, "train"), (0.85, "validation"), (1.0, "test"))
 MANIFEST = "synth.json"
 PREVIEW = "preview.png"
@@ -140,14 +141,28 @@ def synth_object(obj_dir: Path, index: int, *, views: int, size: int, seed: int,
         shores.append((s.scale, round(float(rng.uniform(s.min, s.max)), 1)))
 
     cameras = {}
+    scene = None
+    if background == "photo":
+        # its own stream: a photo corpus shows the objects and cameras of the plain one
+        photo_rng = np.random.default_rng([seed, index, 0xF070])
+        scene = make_scene(photo_rng, spec, cams, light, texel)
     for vi, cam in enumerate(cams):
         name = view_name(vi)
-        backdrop = make_background(rng, background, size, tone)
-        v = render_view(spec, looks, frames, cam, light, backdrop)
-        alpha = np.where(v.mask, 255, 0).astype(np.uint8)
-        write_atomic(obj_dir / f"{name}.png", _png(np.dstack([v.rgb, alpha]), "RGBA"))
-        write_atomic(obj_dir / "depth" / f"{name}.npy", _npy(v.depth))
-        write_atomic(obj_dir / "gt" / "parts" / f"{name}.png", _png(v.parts, "L"))
+        if scene is not None:
+            # a photo: JPEG, no alpha, no mask; the object's own depth is ground truth only,
+            # the view's depth map is the whole scene's (an RGB-D camera's)
+            ph = render_photo(spec, looks, frames, cam, scene, photo_rng)
+            write_atomic(obj_dir / f"{name}.jpg", ph.jpeg)
+            write_atomic(obj_dir / "depth" / f"{name}.npy", _npy(ph.scene_depth))
+            write_atomic(obj_dir / "gt" / "depth" / f"{name}.npy", _npy(ph.object_depth))
+            write_atomic(obj_dir / "gt" / "parts" / f"{name}.png", _png(ph.parts, "L"))
+        else:
+            backdrop = make_background(rng, background, size, tone)
+            v = render_view(spec, looks, frames, cam, light, backdrop)
+            alpha = np.where(v.mask, 255, 0).astype(np.uint8)
+            write_atomic(obj_dir / f"{name}.png", _png(np.dstack([v.rgb, alpha]), "RGBA"))
+            write_atomic(obj_dir / "depth" / f"{name}.npy", _npy(v.depth))
+            write_atomic(obj_dir / "gt" / "parts" / f"{name}.png", _png(v.parts, "L"))
         cameras[name] = cam.to_json()
     write_atomic(obj_dir / "cameras.json", _json({"views": cameras}))
     parts = {str(i): {"material": p.material, "shore_scale": sc, "shore": sh, "name": p.name,
@@ -157,6 +172,7 @@ def synth_object(obj_dir: Path, index: int, *, views: int, size: int, seed: int,
     extra = {"generator": "physlabel synth", "format_version": FORMAT_VERSION, "seed": seed,
              "index": index, "template": spec.template, "dims_m": spec.dims,
              "light_dir": light.tolist(), "background": background,
+             **({"photo": scene.info()} if scene is not None else {}),
              "parts": {str(i): {"kind": p.kind, "thickness_m": p.thickness_m,
                                 "density_kg_m3": table[p.material].density.typ,
                                 "mass_kg": table[p.material].density.typ * p.volume_m3,
@@ -229,7 +245,8 @@ def contact_sheet(out: Path, ids: list[str], views: int, thumb: int = 128, max_v
         y = r * (thumb + cap)
         draw.text((3, y + 1), f"{oid}  {template}  {meta['mass_kg']:.3g} kg  {meta['split']}", fill=(60, 60, 60))
         for c, vi in enumerate(picks):
-            with Image.open(d / f"{view_name(vi)}.png") as im:
+            path = d / f"{view_name(vi)}.png"
+            with Image.open(path if path.exists() else path.with_suffix(".jpg")) as im:
                 tile = im.convert("RGB").resize((thumb, thumb), Image.Resampling.LANCZOS)
             sheet.paste(tile, (c * thumb, y + cap))
     buf = io.BytesIO()
