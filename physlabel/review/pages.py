@@ -202,7 +202,7 @@ def summary_page(ws: Workspace, *, live: bool) -> str:
     body = (f"<h1>Summary: {s['parts']} parts in {len(ws.object_ids())} objects</h1><div class=plots>"
             + bar_chart(dist, title="Material distribution (parts, labels the shards get)", fmt="{:.0f}")
             + histogram(s["confidence_bins"], title="Model confidence (accepted and low-confidence answers)")
-            + bar_chart(agree, title="Agreement per material (track members whose answer is the vote's winner)",
+            + bar_chart(agree, title="Agreement per material (answers that match the vote)",
                         fmt="{:.0%}")
             + bar_chart(fixed, title=f"Corrections so far: {c['total']} in force, {c['stale']} stale",
                         fmt="{:.0f}")
