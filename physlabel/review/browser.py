@@ -21,11 +21,10 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-ne
 def chromium_path() -> str | None:
     """The system Chromium ($PHYSLABEL_CHROMIUM wins), or None."""
     env = os.environ.get("PHYSLABEL_CHROMIUM")
-    for candidate in ([env] if env else []) + list(CHROMIUM_CANDIDATES):
-        if candidate and Path(candidate).is_file() and os.access(candidate, os.X_OK):
+    for candidate in [env] if env else CHROMIUM_CANDIDATES:  # a path given is the only one tried
+        if Path(candidate).is_file() and os.access(candidate, os.X_OK):
             return candidate
-    found = shutil.which("chromium")
-    return found
+    return None if env else shutil.which("chromium")
 
 
 def missing() -> str | None:
@@ -35,6 +34,8 @@ def missing() -> str | None:
     except ImportError:
         return "Playwright's Python client is not installed (pip install -e '.[test]')"
     if chromium_path() is None:
+        if os.environ.get("PHYSLABEL_CHROMIUM"):
+            return f"PHYSLABEL_CHROMIUM={os.environ['PHYSLABEL_CHROMIUM']} is not an executable file"
         return "no Chromium installed (apt-get install -y chromium; .ci/run does this)"
     return None
 

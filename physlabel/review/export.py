@@ -19,12 +19,11 @@ def export(ws: Workspace, out: str | Path, *, progress: bool = False) -> dict[st
     out = Path(out)
     if out.resolve() == ws.root.resolve() or ws.root.resolve() in out.resolve().parents:
         raise UserError(f"export folder {out} lies inside the workspace; choose a folder outside it")
-    order = pages.object_order(ws)
     atomic_write_text(out / "index.html", pages.queue_page(ws, live=False))
     atomic_write_text(out / "summary.html", pages.summary_page(ws, live=False))
     counts = {"objects": 0, "views": 0, "panels": 0}
     for object_id in ws.object_ids():
-        atomic_write_text(out / "objects" / f"{object_id}.html", pages.object_page(ws, object_id, live=False, order=order))
+        atomic_write_text(out / "objects" / f"{object_id}.html", pages.object_page(ws, object_id, live=False))
         for view in ws.object_record(object_id)["views"]:
             data, _ = media.view_image(ws, object_id, view["name"])
             atomic_write_bytes(out / "media" / object_id / "views" / f"{view['name']}{media.image_suffix(view)}", data)

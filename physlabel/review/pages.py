@@ -70,22 +70,13 @@ def queue_page(ws: Workspace, *, live: bool) -> str:
     return _page("queue", "".join(body), depth=0, live=live, script=assets.QUEUE_JS)
 
 
-def object_order(ws: Workspace) -> list[str]:
-    """Objects in the order their most doubtful part comes in the queue (for next/previous)."""
-    seen: dict[str, None] = {}
-    for r in data.queue(ws):
-        seen.setdefault(r["object_id"], None)
-    return list(seen) + [o for o in ws.object_ids() if o not in seen]
-
-
-def object_page(ws: Workspace, object_id: str, *, live: bool, order: list[str] | None = None,
-                reviewer: str | None = None) -> str:
+def object_page(ws: Workspace, object_id: str, *, live: bool, reviewer: str | None = None) -> str:
     record = ws.object_record(object_id)
     infos, note = data.object_parts(ws, object_id)
     infos.sort(key=lambda p: (-p.model_doubt, p.view, p.part))  # not moved by a correction: n/p stay put
     materials = data.materials_info(ws)
     colours = {m["name"]: m["colour"] for m in materials}
-    order = order if order is not None else object_order(ws)
+    order = ws.object_ids()  # previous/next object in id order: cheap on any workspace (the queue orders by doubt)
     at = order.index(object_id) if object_id in order else -1
     prev_id = order[at - 1] if at > 0 else None
     next_id = order[at + 1] if 0 <= at < len(order) - 1 else None
