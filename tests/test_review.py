@@ -2,6 +2,7 @@
 (The pages driven in a real browser: test_review_browser.py.)"""
 import contextlib
 import json
+import signal
 import subprocess
 import sys
 import threading
@@ -339,3 +340,21 @@ def test_color_column_renders_materials_and_is_part_of_the_fingerprint(tmp_path,
     assert ds[next(iter(ds))][0]["label_color"].mode == "RGB"
     assert "label_color" in json.loads((ws.root / "shards" / "dataset_info.json").read_text())["columns"]
     assert set(COLUMNS) >= set(arrow_schema(color=True).names)
+
+
+def test_review_command_serves_on_loopback_until_interrupted(tmp_path):
+    ws = labelled_ws(tmp_path, n=1)
+    proc = subprocess.Popen([sys.executable, "-m", "physlabel.cli.main", "review", str(ws.root), "--port", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = proc.stdout.readline()  # waits for the address line
+        url = line.split(": ", 1)[1].split()[0]
+        assert url.startswith("http://127.0.0.1:")
+        with urllib.request.urlopen(url, timeout=60) as r:
+            assert r.status == 200 and b"Review queue: 6 parts in 1 objects" in r.read()
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=120)
+        assert proc.returncode == 0 and "stopped" in out and "Traceback" not in out
+    finally:
+        if proc.poll() is None:
+            proc.kill()

@@ -6,8 +6,12 @@ import os
 import numpy as np
 import pytest
 
+import factories as f
+
+from physlabel.physics import part_physics
 from physlabel.review import browser
 from physlabel.review import corrections as rc
+from physlabel.shards import decode_row
 from physlabel.stages.rasterize import rasterize
 from test_review import Served, labelled_ws, lock_held_elsewhere, part_entries, view_rows
 
@@ -72,7 +76,10 @@ def test_queue_then_keyboard_correction_is_written_and_rasterized(page, tmp_path
     rasterize(ws, progress=False)
     (row,) = view_rows(ws, "obj00", "000")
     assert {e[:2] for e in part_entries(row, 2)} == {("rubber", "human")}
-    assert all(np.isfinite(e[2]) for e in part_entries(row, 2))
+    maps, part2 = decode_row(row), f.part_map(0) == 2  # the part's pixels now carry rubber's physics
+    expected = part_physics(ws.materials["rubber"], (c.shore_min + c.shore_max) / 2, c.shore_scale)
+    assert np.allclose(maps["friction"][part2], expected.friction) and np.allclose(maps["density"][part2], expected.density)
+    assert np.allclose(maps["youngs_modulus"][part2], expected.youngs_modulus, rtol=1e-6)
 
 
 def test_track_correction_with_the_mouse_and_the_summary(page, tmp_path):
