@@ -149,3 +149,30 @@ def test_backbone_train_global_unfreezes_only_global_blocks():
     grads = {n for n, p in model.backbone.named_parameters() if p.requires_grad}
     assert grads and all(".global_blocks." in f".{n}" for n in grads)
     assert any("frame_blocks" in n for n, _ in model.backbone.named_parameters())
+
+
+def test_causal_global_attention_lets_a_view_see_only_earlier_views():
+    torch.manual_seed(0)
+    agg = Aggregator(embed_dim=32, depth=2, num_heads=2, patch_embed_depth=1, patch_embed_heads=2, img_size=56,
+                     global_attention="causal").eval()
+    views = torch.rand(1, 3, 3, 28, 28)
+    with torch.no_grad():
+        joint = agg(views)
+        for i in range(3):                     # view i as if only views 0..i existed
+            alone = agg(views[:, :i + 1])[-1]
+            assert torch.allclose(joint[-1][:, i], alone[:, i], atol=1e-5)
+        agg.global_attention = "full"
+        full = agg(views)
+    # In the first global block the last view sees every view in both modes; the first view
+    # sees the others only with full attention.
+    assert torch.allclose(full[0][:, 2], joint[0][:, 2], atol=1e-5)
+    assert not torch.allclose(full[0][:, 0], joint[0][:, 0], atol=1e-3)
+
+
+def test_several_views_give_one_output_per_view():
+    model = build_model("tiny").eval()
+    with torch.no_grad():
+        out = model(torch.rand(2, 3, 3, 28, 42))
+        one = model(torch.rand(2, 3, 28, 42))
+    assert out["maps"].shape == (6, 4, 28, 42) and out["log_mass"].shape == (6,)
+    assert one["maps"].shape == (2, 4, 28, 42)

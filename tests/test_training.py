@@ -14,9 +14,9 @@ import torch
 
 from physlabel.errors import UserError
 from physlabel.model.physvggt import CONFIGS
-from physlabel.training.checkpoint import load_model
+from physlabel.training.checkpoint import checkpoint_dir, load_model
 from physlabel.training.config import TrainConfig
-from physlabel.training.data import ShardStream, make_loader
+from physlabel.training.data import ShardStream, make_loader, view_sets
 from physlabel.training.losses import mass_loss, ranking_loss, reconstruction_loss, total_loss, valid_targets
 from physlabel.training.loop import train
 from physlabel.training.normalise import denormalise_maps, normalise_maps
@@ -128,14 +128,15 @@ def test_killed_run_resumes_from_checkpoint(small_shards, tmp_path):
            "--backbone", "tiny", "--crop", "28", "--lr", "1e-3", "--num-workers", "0", "--no-progress"]
     proc = subprocess.Popen([*cmd, "--epochs", "50"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        deadline = time.time() + 60
+        # Wait for the event (the first checkpoint), however long a loaded machine takes; the
+        # run itself is finite, so this ends either way.
         while not (run / "checkpoints" / "latest").exists():
-            assert proc.poll() is None and time.time() < deadline, "training ended before a checkpoint"
+            assert proc.poll() is None, "training ended before a checkpoint"
             time.sleep(0.2)
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    done = json.loads(next((run / "checkpoints").glob("epoch-*/state.json")).read_text())["epoch"]
+    done = json.loads((checkpoint_dir(run, "latest") / "state.json").read_text())["epoch"]
     with pytest.raises(UserError, match="--resume"):
         train(small_shards, run, model_config=CONFIGS["tiny"], train_config=TrainConfig(crop=28))
     subprocess.run([*cmd, "--resume", "--epochs", str(done + 1)], check=True, env={**os.environ})
@@ -156,3 +157,53 @@ def test_feature_cache_reuses_backbone_output(small_shards, tmp_path):
     assert rec["cache_misses"] == first["cache_misses"]               # epoch 2: all hits
     with pytest.raises(UserError, match="frozen"):
         train(small_shards, tmp_path / "run2", model_config=CONFIGS["tiny"], train_config=cfg)
+
+
+def test_view_sets_are_fixed_per_object_and_seed():
+    views = [f"v{i}" for i in range(7)]
+    sets = view_sets("obj1", views, 3, seed=5)
+    assert sets == view_sets("obj1", list(reversed(views)), 3, seed=5)   # not the order read
+    assert all(len(s) == 3 for s in sets) and len(sets) == 3
+    assert set(sum(sets, [])) == set(views)                            # every view used; last set topped up
+    assert view_sets("obj1", views, 3, seed=6) != sets or view_sets("obj2", views, 3, seed=5) != sets
+    assert view_sets("o", ["a"], 2, seed=0) == [["a", "a"]]             # too few views: repeated
+
+
+def test_several_views_per_sample_train_with_a_bounded_cache(tmp_path):
+    data = write_synthetic_shards(tmp_path / "data", train=6, validation=2, size=32, seed=2, views=3)
+    mcfg = CONFIGS["tiny"].replace(backbone_train="frozen")
+    cfg = TrainConfig(crop=28, epochs=2, batch_size=2, num_workers=0, progress=False, cache_features=True,
+                      views_per_sample=2, lr=1e-3)
+    rec = train(data, tmp_path / "causal", model_config=mcfg, train_config=cfg)
+    first, second = [json.loads(x) for x in (tmp_path / "causal" / "metrics.jsonl").read_text().splitlines()]
+    # 6 objects x 2 sets of 2 views; validation is single-view (2 objects x 3 views).
+    assert first["cache_misses"] == 6 * 2 + 6 and second["cache_hits"] - first["cache_hits"] == 6 * 2 + 6
+    entries = list((tmp_path / "causal" / "feature_cache").rglob("*.safetensors"))
+    assert len(entries) == 6 * 2 + 6                                    # epochs reuse the same view sets
+    assert first["train_images_per_s"] > 0 and rec["val_nmae"] > 0
+    full = train(data, tmp_path / "full", model_config=mcfg.replace(global_attention="full"),
+                 train_config=cfg.replace(epochs=1, cache_features=False, views_per_sample=3))
+    assert full["step"] == 3                                             # 6 objects, one set of 3 each, batch 2
+
+
+@pytest.mark.parametrize("option, value", [
+    ("--epochs", "-1"), ("--epochs", "0"), ("--batch-size", "0"), ("--lr", "-1"), ("--lr", "0"),
+    ("--weight-decay", "-0.1"), ("--grad-clip", "-1"), ("--seed", "-3"), ("--crop", "30"), ("--crop", "0"),
+    ("--coupling-layers", "0"), ("--unet-width", "0"), ("--lambda-rank", "-1"), ("--rank-pairs", "0"),
+    ("--lambda-mass", "-1"), ("--property-weights", "1,2"), ("--property-weights", "0,0,0,0"),
+    ("--num-workers", "-1"), ("--max-train-batches", "-1"), ("--views-per-sample", "0"),
+    ("--warm-start-lr-mult", "-1"),
+])
+def test_train_refuses_out_of_range_numbers(cli_run, tmp_path, option, value):
+    result = cli_run("train", tmp_path, "--out", tmp_path / "run", "--backbone", "tiny", option, value, ok=False)
+    assert result.exit_code == 2 and option.lstrip("-") in result.output
+    assert "Traceback" not in result.output and not (tmp_path / "run").exists()
+
+
+def test_train_config_checks_its_own_ranges():
+    with pytest.raises(UserError, match="epochs must be >= 1, got -1"):
+        TrainConfig(epochs=-1)
+    with pytest.raises(UserError, match="lr must be > 0"):
+        TrainConfig().replace(lr=0.0)
+    with pytest.raises(UserError, match="multiple of the 14"):
+        TrainConfig(crop=30)

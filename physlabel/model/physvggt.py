@@ -8,7 +8,10 @@
 
 Inputs are images [B, 3, H, W] in [0, 1] with H, W multiples of 14; outputs are the four
 normalised property maps [B, 4, H, W] in (0, 1) (order: friction, hardness, E, density) and
-log mass [B] (natural log of kilograms).
+log mass [B] (natural log of kilograms). Training may pass several views of one object,
+[B, S, 3, H, W]: the backbone attends across the S views (VGGT's full or StreamVGGT's causal
+global attention, `global_attention`), the heads see each view alone, and the outputs are
+per view, [B*S, 4, H, W] and [B*S].
 """
 from __future__ import annotations
 
@@ -65,6 +68,9 @@ class ModelConfig:
     mass_hidden: tuple[int, ...] = (256, 64)
     mass_dropout: float = 0.1
     backbone_train: str = "frozen"         # frozen | global (global-attention blocks) | full
+    # Across the views of one sample: causal (StreamVGGT, the report's backbone: view i sees
+    # views <= i) or full (VGGT-1B). One view computes the same either way.
+    global_attention: str = "causal"
     layers: tuple[int, ...] = field(default=())  # empty: scaled_layers(depth)
 
     @property
@@ -100,19 +106,21 @@ BACKBONE_TO_CONFIG = {"vggt": "vggt-1b", "tiny": "tiny", "dinov2": "dinov2"}
 
 
 class VGGTBackbone(nn.Module):
-    """Wraps the aggregator: images [B, 3, H, W] -> patch tokens [B, N, 2C] of the chosen layers."""
+    """Wraps the aggregator: images [B, 3, H, W] (or S views [B, S, 3, H, W], attended jointly)
+    -> patch tokens [B*S, N, 2C] of the chosen layers."""
 
     def __init__(self, *, config: ModelConfig) -> None:
         super().__init__()
         c = config
         self.aggregator = Aggregator(embed_dim=c.embed_dim, depth=c.depth, num_heads=c.num_heads,
                                      patch_size=c.patch_size, img_size=c.pos_embed_size,
-                                     patch_embed_depth=c.patch_embed_depth, patch_embed_heads=c.patch_embed_heads)
+                                     patch_embed_depth=c.patch_embed_depth, patch_embed_heads=c.patch_embed_heads,
+                                     global_attention=c.global_attention)
 
     def forward(self, images: torch.Tensor, layers: Sequence[int]) -> list[torch.Tensor]:
-        outs = self.aggregator(images[:, None], layers=layers)
+        outs = self.aggregator(images if images.dim() == 5 else images[:, None], layers=layers)
         start = self.aggregator.patch_start_idx
-        return [o[:, 0, start:] for o in outs]
+        return [o[:, :, start:].flatten(0, 1) for o in outs]
 
 
 class TimmDinoBackbone(nn.Module):
@@ -132,6 +140,7 @@ class TimmDinoBackbone(nn.Module):
         self.register_buffer("_std", torch.tensor((0.229, 0.224, 0.225)).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images: torch.Tensor, layers: Sequence[int]) -> list[torch.Tensor]:
+        images = images.flatten(0, 1) if images.dim() == 5 else images   # no cross-view attention here
         x = (images - self._mean) / self._std
         outs = self.vit.get_intermediate_layers(x, n=list(layers), norm=True, reshape=False)
         return list(outs)
@@ -187,7 +196,7 @@ class PhysVGGT(nn.Module):
         return self
 
     def backbone_features(self, images: torch.Tensor) -> list[torch.Tensor]:
-        """Patch tokens [B, N, token_dim] of the DPT layers (the last one also feeds the mass head)."""
+        """Patch tokens [B*S, N, token_dim] of the DPT layers (the last one also feeds the mass head)."""
         if self.backbone_mode == "frozen":
             with torch.no_grad():
                 return self.backbone(images, self.layers)
@@ -209,8 +218,9 @@ class PhysVGGT(nn.Module):
         return out
 
     def forward(self, images: torch.Tensor, feats: Sequence[torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
-        """`feats`: precomputed backbone features (feature cache); the backbone is then skipped.
-        Going through forward (not forward_heads) keeps DDP's gradient hooks in play."""
+        """images [B, 3, H, W] or [B, S, 3, H, W]; `feats`: precomputed backbone features (feature
+        cache); the backbone is then skipped. Going through forward (not forward_heads) keeps
+        DDP's gradient hooks in play."""
         if feats is None:
             feats = self.backbone_features(images)
         return self.forward_heads(feats, (images.shape[-2], images.shape[-1]))

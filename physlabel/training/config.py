@@ -12,6 +12,28 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from physlabel.errors import UserError
+
+# Allowed range of each numeric setting: (lowest, highest, lowest itself excluded); None = no
+# bound. TrainConfig checks itself against it and `physlabel train` builds its click ranges
+# from it, so a library call and the command refuse the same values.
+LIMITS: dict[str, tuple[float | None, float | None, bool]] = {
+    "lr": (0.0, None, True), "weight_decay": (0.0, None, False), "grad_clip": (0.0, None, False),
+    "batch_size": (1, None, False), "epochs": (1, None, False), "seed": (0, None, False),
+    "crop": (14, None, False), "charbonnier_eps": (0.0, None, True), "lambda_rank": (0.0, None, False),
+    "rank_pairs": (1, None, False), "rank_tau": (0.0, None, True),
+    "rank_eps": (0.0, None, False), "lambda_mass": (0.0, None, False), "num_workers": (0, None, False),
+    "shuffle_buffer": (1, None, False), "max_train_batches": (0, None, False),
+    "views_per_sample": (1, None, False), "warm_start_lr_mult": (0.0, None, False),
+}
+
+
+def limit_text(name: str) -> str:
+    """'>= 1', '> 0', ... for messages and help."""
+    lo, hi, open_lo = LIMITS[name]
+    parts = ([f"{'>' if open_lo else '>='} {lo:g}"] if lo is not None else []) + ([f"<= {hi:g}"] if hi is not None else [])
+    return " and ".join(parts) or "any number"
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -43,6 +65,7 @@ class TrainConfig:
     num_workers: int = 2
     shuffle_buffer: int = 64               # rows shuffled in memory (bounded, streaming)
     max_train_batches: int = 0             # 0 = whole split; >0 caps an epoch (smoke runs)
+    views_per_sample: int = 1              # >1: view sets of one object through the backbone together
     allow_test_objects: bool = False       # True: train even on shards holding ABO-500 test objects
     holdout: str = ""                      # an ABO-500 folder whose test items the shards must not hold
     # lr factor of backbone parameters loaded from --weights when they are trained (the
@@ -59,6 +82,18 @@ class TrainConfig:
     device: str = "auto"                   # auto | cpu | cuda | cuda:N
     amp: str = "auto"                      # auto (bf16 on GPU) | bf16 | off
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name, (lo, hi, open_lo) in LIMITS.items():
+            v = getattr(self, name)
+            if (lo is not None and (v < lo or (open_lo and v == lo))) or (hi is not None and v > hi):
+                raise UserError(f"{name.replace('_', '-')} must be {limit_text(name)}, got {v}")
+        if self.crop % 14:
+            raise UserError(f"crop {self.crop} must be a multiple of the 14-pixel patch size (e.g. 518, 224, 56)")
+        if len(self.property_weights) != 4 or min(self.property_weights) < 0 or not sum(self.property_weights) > 0:
+            raise UserError(f"property-weights must be four numbers >= 0, not all 0, got {self.property_weights}")
+        if not all(0 <= b < 1 for b in self.betas):
+            raise UserError(f"betas must lie in [0, 1), got {self.betas}")
 
     def replace(self, **changes: Any) -> "TrainConfig":
         return dataclasses.replace(self, **changes)

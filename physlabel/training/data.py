@@ -8,6 +8,14 @@ Dense maps come from `physlabel.shards.decode_row` (palette decoding lives there
 A sample: image [3, S, S] float32 in [0, 1] (centre square crop resized to S), target
 [4, S, S] normalised (friction, hardness, log10 E, log10 rho; NaN = invalid), fg [S, S]
 bool, log_mass (ln kg, NaN = none), key "object_id/view".
+
+With `views_per_sample` N > 1 a sample is one view set of an object: image [N, 3, S, S],
+target [N, 4, S, S], fg [N, S, S], log_mass [N], key "object_id/v1+v2+...". An object's
+views are dealt into sets once, by a shuffle seeded with (seed, object_id), never per epoch:
+the same sets come back every epoch, so the feature cache (keyed by the set) holds about one
+entry per image; the last set is topped up from the object's first views, and an object
+with fewer than N views repeats views. Units are then row-group ranges that never split an
+object (rows of one object are contiguous in the shards rasterize writes).
 """
 from __future__ import annotations
 
@@ -47,6 +55,43 @@ def count_rows(files: list[Path]) -> int:
     return sum(shards.open_shard(f).metadata.num_rows for f in files)
 
 
+def view_sets(object_id: str, views: list[str], n: int, seed: int) -> list[list[str]]:
+    """The fixed view sets of one object: its views shuffled by (seed, object_id), in sets of n."""
+    order = sorted(views)
+    random.Random(f"{seed}:{object_id}").shuffle(order)
+    sets = [order[i:i + n] for i in range(0, len(order), n)]
+    if len(sets[-1]) < n:                                   # top up from the first views, cyclically
+        start = len(order) - len(sets[-1])
+        sets[-1] = [order[i % len(order)] for i in range(start, start + n)]
+    return sets
+
+
+def _object_units(files: list[Path], split: str | None) -> tuple[list[tuple[str, tuple[int, ...]]], dict[str, int]]:
+    """Row-group ranges that never split an object, and the rows of each object in `split`;
+    reads the object_id and split columns alone."""
+    units: list[tuple[str, tuple[int, ...]]] = []
+    counts: dict[str, int] = {}
+    for f in files:
+        pf = shards.open_shard(f)
+        cols = [c for c in ("object_id", "split") if c in pf.schema_arrow.names]
+        current: list[int] = []
+        last = None
+        for rg in range(pf.metadata.num_row_groups):
+            table = pf.read_row_group(rg, columns=cols).to_pydict()
+            ids = table["object_id"]
+            if current and ids and ids[0] != last:
+                units.append((str(f), tuple(current)))
+                current = []
+            current.append(rg)
+            last = ids[-1] if ids else last
+            for oid, sp in zip(ids, table.get("split", [split] * len(ids))):
+                if split is None or sp == split:
+                    counts[oid] = counts.get(oid, 0) + 1
+        if current:
+            units.append((str(f), tuple(current)))
+    return units, counts
+
+
 def _centre_square(a: np.ndarray) -> np.ndarray:
     h, w = a.shape[:2]
     s = min(h, w)
@@ -75,7 +120,7 @@ class ShardStream(IterableDataset):
 
     def __init__(self, *, files: list[Path], crop: int, norm: Mapping[str, Any], split: str | None = None,
                  shuffle: bool = True, shuffle_buffer: int = 64, seed: int = 42, rank: int = 0,
-                 world_size: int = 1) -> None:
+                 world_size: int = 1, views_per_sample: int = 1) -> None:
         super().__init__()
         if crop % 14:
             raise UserError(f"--crop {crop} must be a multiple of the 14-pixel patch size (e.g. 518, 224, 56)")
@@ -83,8 +128,14 @@ class ShardStream(IterableDataset):
         self.shuffle, self.shuffle_buffer, self.seed = shuffle, shuffle_buffer, seed
         self.rank, self.world_size = rank, world_size
         self.epoch = 0
-        self.units = [(str(f), rg) for f in files for rg in range(shards.open_shard(f).metadata.num_row_groups)]
+        self.views = views_per_sample
         self.num_rows = count_rows(files)
+        if self.views == 1:
+            self.units = [(str(f), (rg,)) for f in files for rg in range(shards.open_shard(f).metadata.num_row_groups)]
+            self.num_samples = self.num_rows
+        else:
+            self.units, counts = _object_units(files, split)
+            self.num_samples = sum(-(-c // self.views) for c in counts.values())
 
     def set_epoch(self, epoch: int) -> None:
         """Workers are re-created each epoch and copy this, so the shuffle changes per epoch."""
@@ -99,34 +150,50 @@ class ShardStream(IterableDataset):
         share, index = self.world_size * nw, self.rank * nw + wid
         return units[index::share]
 
-    def _rows(self) -> Iterator[dict[str, Any]]:
-        for path, rg in self._my_units():
-            pf = shards.open_shard(path)
-            cols = [c for c in COLUMNS if c in pf.schema_arrow.names]
+    def _unit_rows(self, path: str, row_groups: tuple[int, ...]) -> Iterator[dict[str, Any]]:
+        pf = shards.open_shard(path)
+        cols = [c for c in COLUMNS if c in pf.schema_arrow.names]
+        for rg in row_groups:
             for row in pf.read_row_group(rg, columns=cols).to_pylist():
                 if self.split is None or row.get("split", self.split) == self.split:
                     yield row
 
-    def _sample(self, row: dict[str, Any]) -> dict[str, Any]:
-        sample = preprocess(shards.decode_row(row), crop=self.crop, norm=self.norm, mass_kg=row.get("mass_kg"))
-        sample["key"] = f"{row['object_id']}/{row['view']}"
+    def _items(self) -> Iterator[list[dict[str, Any]]]:
+        """The rows of each sample: [row], or one view set's rows."""
+        for path, row_groups in self._my_units():
+            if self.views == 1:
+                yield from ([row] for row in self._unit_rows(path, row_groups))
+                continue
+            objects: dict[str, dict[str, dict[str, Any]]] = {}        # this unit's rows by object, view
+            for row in self._unit_rows(path, row_groups):
+                objects.setdefault(row["object_id"], {})[row["view"]] = row
+            for oid, rows in objects.items():
+                for names in view_sets(oid, list(rows), self.views, self.seed):
+                    yield [rows[v] for v in names]
+
+    def _sample(self, rows: list[dict[str, Any]]) -> dict[str, Any]:
+        per_view = [preprocess(shards.decode_row(r), crop=self.crop, norm=self.norm, mass_kg=r.get("mass_kg"))
+                    for r in rows]
+        sample = per_view[0] if self.views == 1 else {k: torch.stack([v[k] for v in per_view]) for k in per_view[0]}
+        sample["key"] = f"{rows[0]['object_id']}/{'+'.join(str(r['view']) for r in rows)}"
         return sample
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         info = get_worker_info()
         rng = random.Random(hash((self.seed, self.epoch, self.rank, info.id if info else 0)))
         if not self.shuffle:
-            for row in self._rows():
-                yield self._sample(row)
+            for item in self._items():
+                yield self._sample(item)
             return
-        buf: list[dict[str, Any]] = []
-        for row in self._rows():
-            buf.append(row)
-            if len(buf) >= self.shuffle_buffer:
+        buf: list[list[dict[str, Any]]] = []
+        size = max(1, self.shuffle_buffer // self.views)              # about shuffle_buffer rows held
+        for item in self._items():
+            buf.append(item)
+            if len(buf) >= size:
                 yield self._sample(buf.pop(rng.randrange(len(buf))))
         rng.shuffle(buf)
-        for row in buf:
-            yield self._sample(row)
+        for item in buf:
+            yield self._sample(item)
 
 
 def make_loader(dataset: ShardStream, *, batch_size: int, num_workers: int, drop_last: bool) -> torch.utils.data.DataLoader:

@@ -53,7 +53,14 @@ def _device(spec: str, local_rank: int) -> torch.device:
 
 
 def _to(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
-    return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+    """On the device; with view sets ([B, S, ...]) the targets are flattened to one per view,
+    [B*S, ...], as the model's outputs are, while the images stay [B, S, 3, H, W] so that the
+    backbone sees each set's views together."""
+    out = {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+    if out["image"].dim() == 5:
+        for k in ("target", "fg", "log_mass"):
+            out[k] = out[k].flatten(0, 1)
+    return out
 
 
 def param_groups(model: PhysVGGT, cfg: TrainConfig, *, pretrained: bool) -> list[dict[str, Any]]:
@@ -204,13 +211,15 @@ def train(shards: str | Path, out: str | Path, *, model_config: ModelConfig, tra
             find_unused_parameters=model.backbone_mode != "frozen")
 
     train_ds = ShardStream(files=train_files, crop=cfg.crop, norm=norm, split=cfg.train_split, shuffle=True,
-                           shuffle_buffer=cfg.shuffle_buffer, seed=cfg.seed, rank=rank, world_size=world)
-    # Validation runs on rank 0 over the whole split, so its numbers are never partial.
+                           shuffle_buffer=cfg.shuffle_buffer, seed=cfg.seed, rank=rank, world_size=world,
+                           views_per_sample=cfg.views_per_sample)
+    # Validation runs on rank 0 over the whole split, so its numbers are never partial; one
+    # view at a time, as the model is used (the report infers from a single image).
     val_ds = ShardStream(files=val_files, crop=cfg.crop, norm=norm, split=cfg.val_split,
                          shuffle=False) if val_files and rank == 0 else None
     cache = None
     if cfg.cache_features:
-        n_img = train_ds.num_rows + (val_ds.num_rows if val_ds else 0)
+        n_img = train_ds.num_samples * cfg.views_per_sample + (val_ds.num_rows if val_ds else 0)
         est = fcache.estimate_bytes(images=n_img, layers=len(mcfg.dpt_layers), crop=cfg.crop,
                                     patch_size=mcfg.patch_size, token_dim=mcfg.token_dim)
         root = Path(cfg.cache_dir) if cfg.cache_dir else run / "feature_cache"
@@ -231,7 +240,7 @@ def train(shards: str | Path, out: str | Path, *, model_config: ModelConfig, tra
         t0, seen, loss_sum, nb = time.perf_counter(), 0, 0.0, 0
         sums = torch.zeros(len(PROPERTIES) + 1, dtype=torch.float64)
         cnts = torch.zeros(len(PROPERTIES) + 1, dtype=torch.float64)
-        bar = tqdm(total=train_ds.num_rows // (cfg.batch_size * world), desc=f"epoch {epoch}/{cfg.epochs}",
+        bar = tqdm(total=train_ds.num_samples // (cfg.batch_size * world), desc=f"epoch {epoch}/{cfg.epochs}",
                    unit="batch", disable=not show)
         it = iter(loader)
         while True:
@@ -258,13 +267,14 @@ def train(shards: str | Path, out: str | Path, *, model_config: ModelConfig, tra
             lm = batch["log_mass"].cpu()
             sums[-1] += float(lm[torch.isfinite(lm)].sum())
             cnts[-1] += int(torch.isfinite(lm).sum())
-            nb, seen, loss_sum = nb + 1, seen + batch["image"].shape[0], loss_sum + parts["loss"]
+            nb, seen, loss_sum = nb + 1, seen + batch["target"].shape[0], loss_sum + parts["loss"]
             state["step"] += 1
             bar.update(1)
             bar.set_postfix(loss=f"{parts['loss']:.4f}", img_s=f"{seen * world / (time.perf_counter() - t0):.1f}")
         bar.close()
         if nb == 0:
-            raise UserError(f"the {cfg.train_split} split has fewer than --batch-size {cfg.batch_size} images")
+            unit = "images" if cfg.views_per_sample == 1 else f"view sets of {cfg.views_per_sample}"
+            raise UserError(f"the {cfg.train_split} split has fewer than --batch-size {cfg.batch_size} {unit}")
         if world > 1:
             sums, cnts = sums.to(device), cnts.to(device)
             dist.all_reduce(sums)
