@@ -32,6 +32,8 @@ def review(ws, host, port, reviewer, export_dir):
     from physlabel.review.server import make_server
 
     server = make_server(workspace, host, port, reviewer)
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        click.echo(f"warning: listening on {host}: anyone who can reach it can change this workspace's labels", err=True)
     click.echo(f"review {ws}: {server.url}  (Ctrl-C stops; each correction takes the workspace lock briefly)")
     try:
         server.serve_forever()

@@ -358,3 +358,17 @@ def test_review_command_serves_on_loopback_until_interrupted(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_pages_of_a_workspace_not_yet_labelled(tmp_path):
+    f.folder_object(tmp_path / "src", "obj00", views=2)
+    ingest(tmp_path / "src", tmp_path / "ws", progress=False)
+    ws = Workspace.open(tmp_path / "ws")
+    with Served(ws) as s:
+        for path in ("index.html", "summary.html", "objects/obj00.html"):
+            status, page, _ = s.get(path)
+            assert status == 200, path
+        assert b"0 parts in 1 objects" in s.get("index.html")[1] and b"(not segmented)" in s.get("objects/obj00.html")[1]
+        assert s.get("media/obj00/panels/000_p1.jpg")[0] == 404
+        status, answer = s.post("api/correct", CORRECTION)
+        assert status == 400 and "no part 2 in view 000" in answer["error"]

@@ -120,7 +120,7 @@ function step(d){const i=parts.findIndex(p=>p.key===sel);const j=i+d;
   if(j>=0&&j<parts.length)select(parts[j].key);
   else if(j>=parts.length&&D.next)location.href=D.next;else if(j<0&&D.prev)location.href=D.prev;}
 function chooseMaterial(name){
-  const p=byKey[sel];const m=byName[name];form.material.value=name;
+  const p=byKey[sel];if(!p)return;const m=byName[name];form.material.value=name;
   const current=(p.human&&!p.human.stale)?p.human:p.final;
   if(!current||current.material!==name||current.shore_min==null){form.scale.value=m.shore.scale;form.lo.value=m.shore.min;form.hi.value=m.shore.max;}
 }
@@ -133,12 +133,12 @@ async function post(url,body,done){
   if(!r.ok){banner(j.error||('error '+r.status),'err');return;}
   sessionStorage.setItem('physlabel-flash',j.message||done);location.reload();
 }
-function target(){const p=byKey[sel];return {object_id:D.object_id,view:p.view,part:p.part,track:form.track.checked,
+function target(){const p=byKey[sel];if(!p){banner('no part selected','err');throw new Error('no part selected');}return {object_id:D.object_id,view:p.view,part:p.part,track:form.track.checked,
   reviewer:form.reviewer.value.trim()||null};}
-function save(){localStorage.setItem('physlabel-reviewer',form.reviewer.value.trim());
+function save(){if(!byKey[sel]){banner('this object has no segmented parts to correct','err');return;}localStorage.setItem('physlabel-reviewer',form.reviewer.value.trim());
   post(D.api+'correct',{...target(),material:form.material.value,shore_scale:form.scale.value,
     shore_min:Number(form.lo.value),shore_max:Number(form.hi.value)},'saved');}
-function remove(){post(D.api+'remove',target(),'removed');}
+function remove(){if(!byKey[sel]){banner('this object has no segmented parts to correct','err');return;}post(D.api+'remove',target(),'removed');}
 form.addEventListener('submit',e=>{e.preventDefault();save();});
 $('remove').addEventListener('click',e=>{e.preventDefault();remove();});
 form.material.addEventListener('change',()=>chooseMaterial(form.material.value));
