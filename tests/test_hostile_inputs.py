@@ -412,6 +412,7 @@ def test_abo500_malformed_shared_file_stops_before_any_object(tmp_path, cli_run,
     ("transforms", {"BAD_A": "escapes its folder"}, {}),
     ("traversal", {"BAD_A": "escapes its folder"}, {}),
     ("absolute", {}, {"BAD_A": {"frame1": "is absolute"}}),
+    ("nan_weight", {"BAD_A": "must be a positive number"}, {}),
 ])
 def test_abo500_links_and_paths_outside(tmp_path, what, failed, partial):
     src, out = _abo500_source(tmp_path)
@@ -424,8 +425,10 @@ def test_abo500_links_and_paths_outside(tmp_path, what, failed, partial):
         _link(scene / "transforms.json", out / "transforms.json")
     elif what == "traversal":
         tf["frames"][0]["file_path"] = tf["frames"][1]["file_path"] = "../../../outside/secret.png"
-    else:
+    elif what == "absolute":
         tf["frames"][1]["file_path"] = str(out / "secret.png")
+    else:
+        (src / "filtered_product_weights.json").write_text(json.dumps({"GOOD": 3.2, "BAD": float("nan")}))
     if what in ("traversal", "absolute"):
         (scene / "transforms.json").write_text(json.dumps(tf))
     with watched(must_not_read=[out], may_write=[tmp_path / "ws"]) as w:
@@ -627,3 +630,23 @@ def test_ingest_killed_mid_run_resumes_to_the_same_workspace(tmp_path):
         assert ws.object_record(object_id)["views"] == ref.object_record(object_id)["views"]
         for view in ref.object_record(object_id)["views"]:
             assert ws.object_file(object_id, view["image"]).read_bytes() == ref.object_file(object_id, view["image"]).read_bytes()
+
+
+def test_model_cache_damaged_during_a_run_stops_it_with_one_line(tmp_path):
+    """Damage found after the open check (another process overwrote the file) stops the
+    run, naming the file, instead of failing every remaining object."""
+    import sqlite3
+
+    from physlabel.vlm.cache import CallCache
+
+    cache = CallCache(tmp_path / "calls.sqlite")
+    cache.put("k", {"text": "t"})
+
+    class Damaged:
+        def execute(self, *_):
+            raise sqlite3.DatabaseError("database disk image is malformed")
+
+    cache._local.conn = Damaged()
+    for call in (lambda: cache.get("k"), lambda: cache.put("k", {"text": "u"})):
+        with pytest.raises(UserError, match=f"model-call cache {tmp_path / 'calls.sqlite'} became unreadable"):
+            call()
