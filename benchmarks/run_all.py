@@ -43,10 +43,15 @@ def rows(name: str, f) -> list[tuple[str, str, str, str]]:
                  f"{last['peak_rss_mb'] / first['peak_rss_mb']:.2f}", "~1 (flat)", check(last["peak_rss_mb"] / first["peak_rss_mb"] < 1.3))]
     if name == "segment":
         out = [("classical s per 512x512 view (1 core)", f"{f['s_per_view']:.3f}", "<= 0.2", check(f["s_per_view"] <= 0.2))]
-        for seed, q in (f.get("quality") or {}).items():
-            target = ">= 0.75" if seed == "0" else "reported"
-            out.append((f"classical mean best-match IoU, synth seed {seed}" + (" (default corpus)" if seed == "0" else ""),
-                        f"{q['mean_best_iou']:.4f}", target, check(q["mean_best_iou"] >= 0.75) if seed == "0" else ""))
+        for key, q in (f.get("quality") or {}).items():  # "clean seed 0", "photo seed 7", ...
+            iou_target = 0.70 if key.startswith("photo") else 0.75
+            out.append((f"classical mean best-match IoU, {key}", f"{q['mean_best_iou']:.4f}", f">= {iou_target}",
+                        check(q["mean_best_iou"] >= iou_target)))
+            out.append((f"predicted parts per gt part, {key}", f"{q['parts_per_gt_part']:.3f}", "<= 1.5",
+                        check(q["parts_per_gt_part"] <= 1.5)))
+            if key.startswith("photo"):
+                out.append((f"foreground IoU (estimated), {key}", f"{q['foreground_iou']:.4f}", ">= 0.90",
+                            check(q["foreground_iou"] >= 0.90)))
         return out
     if name == "query":
         return [("HTTP efficiency vs ideal (100 ms server, 16 in flight)", f"{f['efficiency']:.3f}", ">= 0.90", check(f["efficiency"] >= 0.9)),

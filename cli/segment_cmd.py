@@ -57,6 +57,13 @@ def segment(ws, backend, model, points_per_side, points_per_batch, iou_thresh, s
                         pred_iou_thresh=iou_thresh, stability_score_thresh=stability_thresh, device=device),
         post=PostConfig(min_part_area=min_part_area, max_parts=max_parts),
         use_depth=not no_depth, preview=preview)
-    report = segment_ws(Workspace.open(ws), cfg, force=force, workers=workers, progress=not quiet,
+    workspace = Workspace.open(ws)
+    report = segment_ws(workspace, cfg, force=force, workers=workers, progress=not quiet,
                         **executor_kwargs(executor, ray_address, cpus_per_worker, gpus_per_worker))
+    summary = workspace.read_report("segment") or {}
+    if summary.get("views_without_part_masks"):
+        objects = summary.get("objects_with_views_without_part_masks", [])
+        click.echo(f"segment: {summary['views_without_part_masks']} views where SAM2 found no part masks "
+                   f"(kept as one part; flagged no_part_masks in segment.json) in {len(objects)} objects: "
+                   f"{', '.join(objects[:5])}{' ...' if len(objects) > 5 else ''}")
     finish(report)

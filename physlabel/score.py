@@ -34,15 +34,21 @@ def _gt_views(ws: Workspace):
 
 def score_segmentation(ws: Workspace) -> dict[str, Any] | None:
     """Mean best-match IoU of ground-truth parts; over- and under-segmentation counts."""
-    ious, over, under, views, gt_parts = [], 0, 0, 0, 0
+    ious, over, under, views, gt_parts, pred_parts = [], 0, 0, 0, 0, 0
+    fg_ious, failed = [], 0
     for object_id, _, view, gt in _gt_views(ws):
         try:
-            _, pred = view_part_map(ws, object_id, view, "raw")
+            fg, pred = view_part_map(ws, object_id, view, "raw")
         except ItemError:
+            if ws.has_record("segment", object_id):
+                failed += 1  # a view segment failed (no foreground): foreground IoU 0
+                fg_ious.append(0.0)
             continue
         views += 1
+        fg_ious.append(float((fg & (gt > 0)).sum() / max((fg | (gt > 0)).sum(), 1)))
         gt_ids = [g for g in np.unique(gt) if g > 0]
         pred_ids = [p for p in np.unique(pred) if p > 0]
+        pred_parts += len(pred_ids)
         # Contingency table of pixel counts between ground-truth and predicted ids.
         n_gt, n_pred = int(gt.max()) + 1, int(pred.max()) + 1
         joint = np.bincount(gt.ravel().astype(np.int64) * n_pred + pred.ravel(), minlength=n_gt * n_pred).reshape(n_gt, n_pred)
@@ -68,7 +74,10 @@ def score_segmentation(ws: Workspace) -> dict[str, Any] | None:
     return {"views": views, "gt_parts": gt_parts, "mean_best_iou": float(ious_arr.mean()) if ious else None,
             "found_at_iou_0.5": float((ious_arr >= MIN_OVERLAP_IOU).mean()) if ious else None,
             "over_segmented_gt_parts": over, "under_segmented_pred_parts": under,
-            "aggregation": "mean over ground-truth parts of all views"}
+            "parts_per_gt_part": pred_parts / gt_parts if gt_parts else None,
+            "foreground_iou": float(np.mean(fg_ious)) if fg_ious else None, "failed_views": failed,
+            "aggregation": "mean over ground-truth parts of all views; foreground IoU: mean over views "
+                           "(failed views 0); parts per gt part: all predicted over all ground-truth parts"}
 
 
 def score_materials(ws: Workspace) -> dict[str, Any] | None:

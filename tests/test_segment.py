@@ -169,6 +169,40 @@ def test_sam2_tiny_random_model_end_to_end(tmp_path, monkeypatch):
         assert ((parts > 0) == fg).all() and parts.max() >= 1 and len(entry["info"]) == parts.max()
 
 
+def test_sam2_view_without_part_masks_is_flagged(tmp_path, monkeypatch):
+    """A view for which SAM2 returns only the whole object (or nothing) is flagged in the
+    record and counted in the stage's summary; a view with part masks is not."""
+    from physlabel.segment import stage as st
+    from physlabel.segment.postprocess import masks_to_labels as to_labels
+
+    ws = _workspace(tmp_path, n=2, views=2)
+    cfg = SegmentConfig(sam2=Sam2Config(model="fake-sam2"))
+    first = ws.object_ids()[0]
+
+    def fake(rgb, fg, depth=None):
+        if fake.object == first:
+            return to_labels([fg] if fake.view == "000" else [], [0.9], fg)
+        left = fg.copy()
+        left[:, fg.shape[1] // 2:] = False
+        return to_labels([fg, left], [0.9, 0.8], fg)
+
+    monkeypatch.setitem(st._BACKEND_CACHE, ("sam2", cfg.sam2), fake)
+    real = st.segment_view
+
+    def spy(ws_, object_id, view, cfg_, backend):
+        fake.object, fake.view = object_id, view["name"]
+        return real(ws_, object_id, view, cfg_, backend)
+
+    monkeypatch.setattr(st, "segment_view", spy)
+    monkeypatch.setattr(st, "model_identity", lambda model: {"model": model})
+    segment(ws, cfg, progress=False)
+    views = ws.read_record("segment", first)["views"]
+    assert all("no part masks" in views[v]["no_part_masks"] for v in ("000", "001"))
+    assert not any("no_part_masks" in v for v in ws.read_record("segment", ws.object_ids()[1])["views"].values())
+    summary = ws.read_report("segment")
+    assert summary["views_without_part_masks"] == 2 and summary["objects_with_views_without_part_masks"] == [first]
+
+
 def test_cli_segment(tmp_path):
     from click.testing import CliRunner
 

@@ -11,7 +11,7 @@ from physlabel.fsutil import atomic_write_bytes
 from physlabel.identity import model_identity
 from physlabel.imageio import load_depth, load_mask, read_rgb, write_label_png
 from physlabel.segment.classical import ClassicalConfig, segment_classical
-from physlabel.segment.foreground import estimate_foreground
+from physlabel.segment.foreground import MASK_HINT, estimate_foreground
 from physlabel.segment.postprocess import PostConfig, clean_part_map
 from physlabel.segment.sam2 import Sam2Config
 from physlabel.workspace import Workspace
@@ -51,11 +51,12 @@ def get_backend(cfg: SegmentConfig):
     return _BACKEND_CACHE[key]
 
 
-def view_foreground(ws: Workspace, object_id: str, view: dict, rgb: np.ndarray) -> tuple[np.ndarray, str]:
+def view_foreground(ws: Workspace, object_id: str, view: dict, rgb: np.ndarray,
+                    depth: np.ndarray | None = None) -> tuple[np.ndarray, str]:
     size = (rgb.shape[1], rgb.shape[0])
     if view.get("mask"):
         return load_mask(ws.object_file(object_id, view["mask"]), size), "mask"
-    return estimate_foreground(rgb), "estimated"
+    return estimate_foreground(rgb, depth, view.get("K")), "estimated"
 
 
 def segment_view(ws: Workspace, object_id: str, view: dict, cfg: SegmentConfig, backend) -> tuple[dict, np.ndarray, np.ndarray]:
@@ -68,12 +69,12 @@ def segment_view(ws: Workspace, object_id: str, view: dict, cfg: SegmentConfig, 
         raise ItemError(f"image of view {name} is unreadable ({exc})") from None
     if float(rgb.reshape(-1, 3).std(0).max()) < 1.0:
         raise ItemError("the image is a single colour (nothing to segment)")
-    fg, fg_source = view_foreground(ws, object_id, view, rgb)
-    if not fg.any():
-        raise ItemError(f"empty foreground ({fg_source})")
     depth = None
     if cfg.use_depth and view.get("depth"):
         depth = load_depth(ws.object_file(object_id, view["depth"]), (rgb.shape[1], rgb.shape[0]))
+    fg, fg_source = view_foreground(ws, object_id, view, rgb, depth)
+    if not fg.any():
+        raise ItemError(f"empty foreground ({fg_source})" + (f"; {MASK_HINT}" if fg_source == "estimated" else ""))
     if depth is not None and cfg.effective_backend == "classical":
         raw, scores = backend(rgb, fg, depth, K=view.get("K"))  # normals need the intrinsics
     else:
@@ -84,7 +85,30 @@ def segment_view(ws: Workspace, object_id: str, view: dict, cfg: SegmentConfig, 
     atomic_write_bytes(folder / f"{name}.fg.png", write_label_png(fg.astype(np.uint8) * 255))
     entry = {"status": "ok", "parts": f"segment/{name}.parts.png", "foreground": f"segment/{name}.fg.png",
              "foreground_source": fg_source, "info": info}
+    if cfg.effective_backend == "sam2" and no_part_masks(raw, fg):
+        entry["no_part_masks"] = NO_PART_MASKS  # the view is one part: say so, never pass it as segmented
     return entry, rgb, parts
+
+
+NO_PART_MASKS = "SAM2 returned no part masks for this view (at most the whole object): one part"
+
+
+def no_part_masks(raw: np.ndarray, fg: np.ndarray) -> bool:
+    """True when the backend's masks name nothing smaller than the whole object: no label,
+    or one label covering (nearly) all of the foreground."""
+    ids, counts = np.unique(raw[fg], return_counts=True)
+    counts = counts[ids > 0]
+    return counts.size == 0 or (counts.size == 1 and counts[0] >= 0.9 * fg.sum())
+
+
+def views_without_parts(ws: Workspace) -> dict[str, list[str]]:
+    """object id -> views whose SAM2 masks held no parts (the segment records' flag)."""
+    out = {}
+    for object_id, rec in ws.iter_records("segment"):
+        flagged = [name for name, v in rec.get("views", {}).items() if v.get("no_part_masks")]
+        if flagged:
+            out[object_id] = flagged
+    return out
 
 
 @dataclass(frozen=True)
@@ -92,6 +116,11 @@ class SegmentStage:
     cfg: SegmentConfig = field(default_factory=SegmentConfig)
     name: str = "segment"
     upstream: str = "ingest"
+
+    def summary(self, ws: Workspace) -> dict[str, Any]:
+        flagged = views_without_parts(ws)
+        return {"views_without_part_masks": sum(len(v) for v in flagged.values()),
+                "objects_with_views_without_part_masks": sorted(flagged)}
 
     def config(self) -> dict[str, Any]:
         backend = self.cfg.effective_backend

@@ -1,0 +1,97 @@
+"""Foreground on any background: which prior the estimator takes, and what each one keeps."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from physlabel.errors import ItemError
+from physlabel.ingest import ingest
+from physlabel.segment.foreground import MASK_HINT, estimate_foreground, grabcut_foreground
+from physlabel.segment.stage import SegmentStage
+from physlabel.synth.cameras import Camera, look_at, pixel_rays
+from physlabel.synth.geometry import Box, Solid
+from physlabel.synth.render import cast
+from physlabel.workspace import Workspace
+
+
+def _iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def _scene(size=96):
+    """Scene depth of a camera 30 deg above a floor: the object (a box at the origin), an
+    occluder in front of its lower half, another box standing apart behind it, a wall."""
+    f_px = (size / 2) / np.tan(np.radians(20))
+    c = (size - 1) / 2
+    eye = np.array([2.2, 0.0, 1.3])
+    cam = Camera(np.array([[f_px, 0, c], [0, f_px, c], [0, 0, 1.0]]), look_at(eye, np.array([0, 0, 0.3])), size, size)
+    shapes = [(1, Solid(Box((0, 0, 0.35), (0.25, 0.25, 0.35)))),
+              (2, Solid(Box((0.75, 0.05, 0.1), (0.08, 0.12, 0.1)))),  # occluder, between camera and object
+              (3, Solid(Box((-1.2, 0.6, 0.3), (0.2, 0.2, 0.3))))]  # another object, apart and behind
+    dirs = pixel_rays(cam)
+    depth, part, _, _ = cast(shapes, cam, dirs)
+    with np.errstate(divide="ignore"):
+        t_floor = np.where(dirs[:, 2] < 0, -eye[2] / dirs[:, 2], np.inf)
+        t_wall = np.where(dirs[:, 0] < 0, (-3.0 - eye[0]) / dirs[:, 0], np.inf)  # a wall at x = -3
+    depth = np.where(part > 0, depth, np.minimum(t_floor, t_wall))
+    return depth.reshape(size, size).astype(np.float32), part.reshape(size, size), cam.K
+
+
+def test_scene_depth_keeps_the_object_without_occluder_floor_or_other_objects():
+    depth, part, K = _scene()
+    assert (part == 2).any() and (part == 3).any() and (depth > 0).all()
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(60, 200, depth.shape + (3,), dtype=np.uint8)  # colour says nothing here
+    fg = estimate_foreground(rgb, depth, K)
+    assert _iou(fg, part == 1) > 0.95
+    assert not (fg & (part == 2)).any() and not (fg & (part == 3)).any()
+
+
+def test_object_only_depth_is_the_mask():
+    depth = np.zeros((64, 64), np.float32)
+    depth[20:50, 10:40] = 1.5
+    rgb = np.full((64, 64, 3), 128, np.uint8)
+    assert np.array_equal(estimate_foreground(rgb, depth), depth > 0)
+
+
+def _textured(size=128, seed=0):
+    """A wooden-table-like background: strong stripes and noise, no uniform border."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:size, 0:size]
+    grain = 0.5 + 0.5 * np.sin(x / 3.0 + 2 * np.sin(y / 17.0))
+    base = np.array([150, 95, 55]) * (0.7 + 0.3 * grain)[..., None] + rng.normal(0, 8, (size, size, 3))
+    return np.clip(base, 0, 255).astype(np.uint8)
+
+
+def test_textured_background_goes_to_grabcut_and_finds_the_object():
+    rgb = _textured()
+    y, x = np.mgrid[0:128, 0:128]
+    obj = (x - 60) ** 2 / 30 ** 2 + (y - 66) ** 2 / 24 ** 2 <= 1
+    rgb[obj] = (235, 235, 240)  # a white cup on the table
+    rgb[obj & (y < 60)] = (40, 110, 190)  # with a blue band: two colours, one object
+    fg = estimate_foreground(rgb)
+    assert _iou(fg, obj) > 0.9
+    assert np.array_equal(fg, grabcut_foreground(rgb))  # the border is not a uniform backdrop
+
+
+def test_uniform_backdrop_keeps_the_backdrop_prior():
+    rgb = np.full((80, 80, 3), 236, np.uint8)
+    assert not estimate_foreground(rgb).any()  # nothing there: empty, never the whole image
+    rgb[20:60, 30:50] = (90, 40, 30)
+    assert _iou(estimate_foreground(rgb), np.pad(np.ones((40, 20), bool), ((20, 20), (30, 30)))) > 0.95
+
+
+def test_empty_estimate_says_how_to_give_a_mask(tmp_path):
+    import cv2
+
+    (tmp_path / "src" / "obj").mkdir(parents=True)
+    rgb = np.full((48, 48, 3), 230, np.uint8)
+    rgb[0, 0] = 0  # not a single colour, but only backdrop
+    cv2.imwrite(str(tmp_path / "src" / "obj" / "000.png"), rgb)
+    ingest(tmp_path / "src", tmp_path / "ws", progress=False)
+    ws = Workspace.open(tmp_path / "ws")
+    assert ws.object_record("obj")["views"][0]["mask"] is None
+    with pytest.raises(ItemError, match="empty foreground") as err:
+        SegmentStage().process(ws, "obj")
+    assert "alpha channel" in str(err.value) and "masks/" in str(err.value)
+    assert "alpha channel" in MASK_HINT
