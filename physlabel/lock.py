@@ -41,9 +41,10 @@ class WorkspaceLock:
     Taking it first removes temporary files that killed runs left in the workspace: no
     other writer can be in the middle of writing one."""
 
-    def __init__(self, root: str | Path, command: str | None = None):
+    def __init__(self, root: str | Path, command: str | None = None, *, clean_temps: bool = True):
         self.root = Path(root).resolve()
         self.command = command or " ".join(["physlabel", *sys.argv[1:]])[:300]
+        self.clean_temps = clean_temps  # a run cleans once; a short write (a review correction) need not
         self.removed_temps = 0
 
     def __enter__(self) -> "WorkspaceLock":
@@ -67,7 +68,8 @@ class WorkspaceLock:
             os.ftruncate(fd, 0)
             os.pwrite(fd, json.dumps(info).encode(), 0)
             _held[self.root] = [fd, 1]
-        self.removed_temps = clean_stale_temps(self.root)
+        if self.clean_temps:
+            self.removed_temps = clean_stale_temps(self.root)
         return self
 
     def __exit__(self, *exc) -> None:

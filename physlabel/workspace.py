@@ -188,11 +188,11 @@ class Workspace:
     def write_report(self, stage: str, report: dict[str, Any]) -> None:
         atomic_write_json(self.root / "reports" / f"{stage}.json", report)
 
-    def lock(self, command: str | None = None):
+    def lock(self, command: str | None = None, *, clean_temps: bool = True):
         """The one-writer lock (`with ws.lock():`); see physlabel/lock.py."""
         from physlabel.lock import WorkspaceLock
 
-        return WorkspaceLock(self.root, command)
+        return WorkspaceLock(self.root, command, clean_temps=clean_temps)
 
     def write_pipeline(self, config: dict[str, Any]) -> None:
         """The effective configuration of a `physlabel run` (per stage, every option)."""

@@ -41,7 +41,7 @@ class WorkspaceBusy(UserError):
 def _writing(ws: Workspace, what: str):
     """The workspace lock for one write, taken briefly like any stage takes it."""
     with _write_guard:
-        lock = ws.lock(f"physlabel review ({what})")
+        lock = ws.lock(f"physlabel review ({what})", clean_temps=False)
         try:
             lock.__enter__()
         except WorkspaceError:  # cannot write at all (disk full, read-only): said as it is

@@ -22,7 +22,7 @@ CHAT = ("{% for message in messages %}<|im_start|>{{ message['role'] }}\n"
         "{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}")
 
 
-def build_tiny_qwen(out_dir: str | Path, arch: str = "qwen2_5_vl", head_dim: int = 16) -> None:
+def build_tiny_qwen(out_dir: str | Path, arch: str = "qwen2_5_vl", head_dim: int = 16, max_positions: int = 2048) -> None:
     """A randomly initialised Qwen2.5-VL or Qwen3-VL (< 1 MB at head_dim 16) with a byte-level BPE
     trained here. `head_dim` 64 suits servers whose CPU attention needs it (vLLM rejects 16)."""
     import torch
@@ -46,7 +46,7 @@ def build_tiny_qwen(out_dir: str | Path, arch: str = "qwen2_5_vl", head_dim: int
     heads = 4 if head_dim == 16 else 2
     hidden = heads * head_dim
     text = dict(vocab_size=len(fast), hidden_size=hidden, intermediate_size=2 * hidden, num_hidden_layers=2,
-                num_attention_heads=heads, num_key_value_heads=2 if heads == 4 else 1, max_position_embeddings=2048,
+                num_attention_heads=heads, num_key_value_heads=2 if heads == 4 else 1, max_position_embeddings=max_positions,
                 pad_token_id=ids["<|endoftext|>"])
     half = head_dim // 2  # mrope sections (t, h, w) sum to head_dim / 2, in Qwen's 1 : 1.5 : 1.5
     t = half // 4
