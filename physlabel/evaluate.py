@@ -32,7 +32,7 @@ from physlabel.imageio import load_image
 from physlabel.metrics import MetricAccumulator
 from physlabel.physics import hardness_axis
 from physlabel.predict import MAP_NAMES, Predictor
-from physlabel.shards import decode_row, iter_rows, shard_files
+from physlabel.shards import decode_row, iter_rows, open_shard, shard_files
 
 
 def evaluate_shards(predictor: Predictor, shards_dir: str | Path, split: str = "test", *, batch_size: int = 8,
@@ -43,6 +43,8 @@ def evaluate_shards(predictor: Predictor, shards_dir: str | Path, split: str = "
     files = shard_files(resolve_shard_dir(shards_dir), split)
     if not files:
         raise UserError(f"no {split} shards under {shards_dir}")
+    for path in files:  # a damaged footer stops eval, naming the file, before any prediction
+        open_shard(path)
     pixels = {k: MetricAccumulator() for k in MAP_NAMES}
     per_object: dict[str, dict[str, MetricAccumulator]] = collections.defaultdict(lambda: {k: MetricAccumulator() for k in MAP_NAMES})
     masses: dict[str, list[float]] = collections.defaultdict(list)
