@@ -29,6 +29,8 @@ COMMANDS = [
     ("train_cmd", "train"),
     ("predict_cmd", "predict"),
     ("predict_cmd", "evaluate"),  # the `eval` command
+    ("ask_cmd", "describe"),
+    ("ask_cmd", "ask"),
     ("demo_cmd", "demo"),
 ]
 

@@ -226,13 +226,15 @@ def nearest_material(values: dict[str, float], table: MaterialTable) -> tuple[st
     return best, best_d
 
 
-def regions_of(rgb: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Part-like regions of the image (the classical segmenter), for the per-region summary."""
-    from physlabel.segment.classical import ClassicalConfig, segment_classical
-    from physlabel.segment.postprocess import PostConfig, clean_part_map
+def regions_of(rgb: np.ndarray, mask: np.ndarray, cfg: Any = None) -> np.ndarray:
+    """Part-like regions of the image, for the per-region summary: the classical segmenter,
+    or the backend of a segment.stage.SegmentConfig (SAM2), with the segment stage's clean-up."""
+    from physlabel.segment.postprocess import clean_part_map
+    from physlabel.segment.stage import SegmentConfig, get_backend
 
-    raw, scores = segment_classical(rgb, mask, None, ClassicalConfig())
-    parts, _ = clean_part_map(raw, mask, PostConfig().for_backend("classical"), scores)
+    cfg = cfg or SegmentConfig(backend="classical")
+    raw, scores = get_backend(cfg)(rgb, mask, None)
+    parts, _ = clean_part_map(raw, mask, cfg.post.for_backend(cfg.effective_backend), scores)
     return parts
 
 
@@ -372,18 +374,13 @@ def predict_images(paths: Iterable[str | Path], run: str | Path, out_dir: str | 
         chunk, rgbs, masks, sources = [], [], [], []
         for i in range(start, min(start + batch_size, len(paths))):
             try:
-                img = load_image(paths[i])
-                fg, source = foreground_of(img.rgb, img.alpha)
-                if preprocess == "crop":
-                    top, left, side = centre_square_box(*fg.shape)
-                    if not fg[top:top + side, left:left + side].any():
-                        raise ItemError("the object lies outside the centre square crop; try --preprocess pad")
+                rgb, fg, source = load_input(paths[i], preprocess)
             except ItemError as exc:
                 results[i] = {"image": str(paths[i]), "error": str(exc)}
                 bar.update(1)
                 continue
             chunk.append(i)
-            rgbs.append(img.rgb)
+            rgbs.append(rgb)
             masks.append(fg)
             sources.append(source)
         if not chunk:
@@ -393,6 +390,18 @@ def predict_images(paths: Iterable[str | Path], run: str | Path, out_dir: str | 
             bar.update(1)
     bar.close()
     return [r for r in results if r is not None]
+
+
+def load_input(path: Path, preprocess: str = "crop") -> tuple[np.ndarray, np.ndarray, str]:
+    """(RGB, object mask, foreground source) of one input image; ItemError (with its reason)
+    when it cannot be predicted: unreadable, no object found, object outside the crop."""
+    img = load_image(path)
+    fg, source = foreground_of(img.rgb, img.alpha)
+    if preprocess == "crop":
+        top, left, side = centre_square_box(*fg.shape)
+        if not fg[top:top + side, left:left + side].any():
+            raise ItemError("the object lies outside the centre square crop; try --preprocess pad")
+    return img.rgb, fg, source
 
 
 def _write_outputs(path: Path, rgb: np.ndarray, pred: Prediction, dest: Path, table: MaterialTable,

@@ -18,14 +18,32 @@ BACKENDS = ("http", "local", "mock")
 @dataclass
 class VLMRequest:
     images: list[bytes]  # encoded images, in the order the prompt names them
-    prompt: str
-    schema: dict[str, Any]  # JSON schema of the answer
-    task: str  # "query" (one part) or "refine" (a composite of all views)
+    prompt: str  # the last user turn
+    schema: dict[str, Any] | None  # JSON schema of the answer; None: free text, sent unconstrained
+    task: str  # "query" (one part), "refine" (a composite of all views), "ask" or "describe" (free text)
     mime: str = "image/jpeg"
     # Closed answer sets a scoring backend can rank instead of generating (task-specific).
     choices: dict[str, list[str]] = field(default_factory=dict)
     # Facts only the mock backend may read (ground truth, a stable item key). Never sent.
     hints: dict[str, Any] = field(default_factory=dict)
+    # A conversation's turns before `prompt`: {"role": "system" | "user" | "assistant",
+    # "content": text}. The images go with the first user turn (see `turns`).
+    messages: list[dict[str, str]] = field(default_factory=list)
+
+
+def turns(request: VLMRequest) -> list[tuple[str, str, bool]]:
+    """(role, text, carries the images) of every turn, `prompt` last: what each backend
+    formats in its own way. Only the first user turn carries the images, so a long
+    conversation sends them once."""
+    out, placed = [], False
+    for message in [*request.messages, {"role": "user", "content": request.prompt}]:
+        role = message["role"]
+        if role not in ("system", "user", "assistant"):
+            raise ValueError(f"unknown message role {role!r}")
+        first_user = role == "user" and not placed
+        placed = placed or first_user
+        out.append((role, str(message["content"]), first_user))
+    return out
 
 
 @dataclass

@@ -43,9 +43,14 @@ def _when_unlocked(fn: Callable[[], T], attempts: int = 40) -> T:
 
 
 def cache_key(*, images: list[bytes], prompt: str, prompt_version: str, backend: str, model: str,
-              params: dict[str, Any]) -> str:
+              params: dict[str, Any], messages: list[dict[str, str]] | None = None) -> str:
+    """`messages`: a conversation's earlier turns; left out of the hash when there are none,
+    so single-turn keys are what they always were."""
     h = hashlib.sha256()
-    for part in (prompt_version, backend, model, json.dumps(params, sort_keys=True), prompt):
+    parts = [prompt_version, backend, model, json.dumps(params, sort_keys=True), prompt]
+    if messages:
+        parts.append(json.dumps(messages, sort_keys=True))
+    for part in parts:
         h.update(part.encode())
         h.update(b"\x00")
     for image in images:

@@ -55,7 +55,7 @@ class VLMClient:
             params = {"extras": extras(request)}
         return cache_key(images=request.images, prompt=request.prompt, prompt_version=self.prompt_version,
                          backend=self.backend.name, model=json.dumps(self.identity, sort_keys=True, default=str),
-                         params=params)
+                         params=params, messages=request.messages)
 
     def ask(self, request: VLMRequest, is_valid: Callable[[str], bool] = lambda _: True) -> CallResult:
         """One call, from the cache when it was made before; an identical call already in

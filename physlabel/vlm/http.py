@@ -30,7 +30,7 @@ import urllib3
 from urllib3.exceptions import HTTPError as TransportError, NewConnectionError, TimeoutError as TransportTimeout
 
 from physlabel.errors import ServiceUnavailable, UserError
-from physlabel.vlm.base import Completion, VLMError, VLMRequest
+from physlabel.vlm.base import Completion, VLMError, VLMRequest, turns
 from physlabel.vlm.constrain import compact_regex, gbnf, token_budget
 
 log = logging.getLogger(__name__)
@@ -39,6 +39,7 @@ DEFAULT_KEY_ENV = "PHYSLABEL_API_KEY"
 # Calls in a row that found no server at all: past this the stage stops with one line
 # instead of failing every remaining object one by one.
 MAX_CONSECUTIVE_REFUSALS = 20
+FREE_TEXT_TOKENS = 1024  # max_tokens of an answer without a schema (ask, describe) unless given
 
 
 class RateLimiter:
@@ -173,10 +174,12 @@ class HttpBackend:
         return headers
 
     # --- payloads per dialect -------------------------------------------------------------
-    def _budget(self, schema: dict[str, Any]) -> int:
+    def _budget(self, schema: dict[str, Any] | None) -> int:
         """max_tokens: as given, else the longest compact answer the schema allows."""
         if self.max_tokens is not None:
             return self.max_tokens
+        if schema is None:
+            return FREE_TEXT_TOKENS
         try:
             return token_budget(schema)
         except (ValueError, KeyError):
@@ -184,8 +187,11 @@ class HttpBackend:
 
     def _constraint(self, req: VLMRequest) -> dict[str, Any]:
         """The request fields that constrain the answer to its compact JSON form where the
-        server can (no free whitespace to loop on), else its JSON schema."""
+        server can (no free whitespace to loop on), else its JSON schema; a free-text
+        request (no schema) is sent without any."""
         schema = req.schema
+        if schema is None:
+            return {}
         try:
             if self.dialect == "vllm":
                 regex = compact_regex(schema)
@@ -220,16 +226,18 @@ class HttpBackend:
         images = [base64.b64encode(img).decode("ascii") for img in req.images]
         budget = self._budget(req.schema)
         if self.dialect == "ollama":  # Ollama takes a JSON schema and nothing finer
+            messages = [{"role": role, "content": text, **({"images": images} if with_images else {})}
+                        for role, text, with_images in turns(req)]
             return f"{self.base_url}/api/chat", {
-                "model": self.model, "stream": False, "format": req.schema,
-                "messages": [{"role": "user", "content": req.prompt, "images": images}],
-                "options": {"temperature": self.temperature, "num_predict": budget},
+                "model": self.model, "stream": False, **({"format": req.schema} if req.schema is not None else {}),
+                "messages": messages, "options": {"temperature": self.temperature, "num_predict": budget},
             }
-        content: list[dict[str, Any]] = [{"type": "text", "text": req.prompt}]
-        content += [{"type": "image_url", "image_url": {"url": f"data:{req.mime};base64,{b64}"}} for b64 in images]
+        pictures = [{"type": "image_url", "image_url": {"url": f"data:{req.mime};base64,{b64}"}} for b64 in images]
+        messages = [{"role": role, "content": [{"type": "text", "text": text}] + pictures} if with_images else
+                    {"role": role, "content": text} for role, text, with_images in turns(req)]
         return f"{self.base_url}/v1/chat/completions", {
             "model": self.model, "temperature": self.temperature, "max_tokens": budget,
-            "messages": [{"role": "user", "content": content}], **self._constraint(req),
+            "messages": messages, **self._constraint(req),
         }
 
     def _parse(self, body: dict[str, Any]) -> tuple[str, dict[str, int], str | None]:

@@ -12,7 +12,8 @@ sets with the model's log-likelihoods, so it is always schema-valid:
   2. shore scale: "A" / "D" scored the same way after the chosen material;
   3. hardness: each bin `lo, "shore_max": hi` scored after `"shore_min": `.
 Confidence is the winner's softmax-normalised probability over the vocabulary.
-Refine task: greedy generation (do_sample=False) of the prompt + images; the stage validates.
+Refine, ask and describe: greedy generation (do_sample=False) of the conversation + images
+(the stage validates or grounds the text).
 Details: docs/vlm_local.md.
 """
 from __future__ import annotations
@@ -28,7 +29,7 @@ from typing import Any, Sequence
 
 from physlabel.errors import UserError
 from physlabel.fsutil import model_folder_kind
-from physlabel.vlm.base import Completion, VLMError, VLMRequest
+from physlabel.vlm.base import Completion, VLMError, VLMRequest, turns
 
 HINT = ("pass --model with a local folder of a Qwen2.5-VL / Qwen3-VL model (transformers save_pretrained "
         "layout) or a hub id already in the local Hugging Face cache, e.g. download "
@@ -148,10 +149,10 @@ class LocalBackend:
         start = time.perf_counter()
         with self._lock:
             try:
-                if request.task == "refine":
-                    text, usage = self._generate(request)
-                else:
+                if request.task == "query":
                     text, usage = self._query(request)
+                else:
+                    text, usage = self._generate(request)
             except VLMError:
                 raise
             except self._torch.cuda.OutOfMemoryError as exc:
@@ -162,19 +163,20 @@ class LocalBackend:
 
     # -- encoding ---------------------------------------------------------------------------
     def encode(self, request: VLMRequest) -> dict[str, Any]:
-        """The processor's tensors for the prompt + images, ending with the assistant turn's start."""
+        """The processor's tensors for the conversation (the images in its first user turn),
+        ending with the assistant turn's start."""
         from PIL import Image, UnidentifiedImageError
 
-        content: list[dict[str, Any]] = []
+        pictures: list[dict[str, Any]] = []
         for i, data in enumerate(request.images):
             try:
                 img = Image.open(io.BytesIO(data))
                 img.load()
             except (UnidentifiedImageError, OSError) as exc:
                 raise VLMError("bad_image", f"image {i} cannot be decoded: {exc}") from None
-            content.append({"type": "image", "image": img.convert("RGB")})
-        content.append({"type": "text", "text": request.prompt})
-        msgs = [{"role": "user", "content": content}]
+            pictures.append({"type": "image", "image": img.convert("RGB")})
+        msgs = [{"role": role, "content": (pictures if with_images else []) + [{"type": "text", "text": text}]}
+                for role, text, with_images in turns(request)]
         enc = self.processor.apply_chat_template(msgs, add_generation_prompt=True, tokenize=True,
                                                  return_dict=True, return_tensors="pt")
         return dict(enc)

@@ -6,6 +6,8 @@ probability `noise` it answers a plausible wrong one (steel for aluminum, leathe
 fabric, ...). That makes it the instrument for measuring what cross-view refinement buys.
 Without ground truth it answers by a simple colour rule. On the refine task it reports
 the labels that disagree with the truth, missing each with probability `refine_noise`.
+On the ask and describe tasks it answers from the region table in hints["table"]
+(physlabel.ask.mock_answers), stating an invented mass with probability `invent`.
 """
 from __future__ import annotations
 
@@ -35,9 +37,10 @@ class MockBackend:
     identity_options = ("noise", "refine_noise", "seed", "low_confidence_rate")  # base.backend_identity
 
     def __init__(self, *, table: MaterialTable | None = None, noise: float = 0.0, refine_noise: float = 0.05,
-                 low_confidence_rate: float = 0.03, seed: int = 0, model: str = "mock-vlm"):
-        if not 0 <= noise <= 1 or not 0 <= refine_noise <= 1:
+                 low_confidence_rate: float = 0.03, seed: int = 0, model: str = "mock-vlm", invent: float = 0.0):
+        if not 0 <= noise <= 1 or not 0 <= refine_noise <= 1 or not 0 <= invent <= 1:
             raise ValueError("noise must lie in [0, 1]")
+        self.invent = invent  # ask/describe: probability of an answer that states a number not in the table
         self.table = table or load_table()
         self.noise, self.refine_noise = noise, refine_noise
         self.low_confidence_rate = low_confidence_rate
@@ -51,14 +54,20 @@ class MockBackend:
 
     def cache_extras(self, request: VLMRequest) -> Any:
         """The mock answers from its hints (truth, item key), so they belong in the cache key."""
-        return json.loads(json.dumps(request.hints, sort_keys=True, default=str))
+        extras = json.loads(json.dumps(request.hints, sort_keys=True, default=str))
+        return {**extras, "invent": self.invent} if self.invent else extras  # keys without it stay as they were
 
     def _rng(self, task: str, key: str) -> np.random.Generator:
         digest = hashlib.sha1(f"{self.seed}|{task}|{key}".encode()).hexdigest()
         return np.random.default_rng(int(digest[:16], 16))
 
     def complete(self, request: VLMRequest) -> Completion:
-        if request.task == "refine":
+        if request.task in ("ask", "describe"):
+            from physlabel.ask.mock_answers import mock_answer
+
+            turns = json.dumps([request.messages, request.prompt])  # a retry or a later turn draws anew
+            text = mock_answer(request, self._rng(request.task, f"{request.hints.get('key')}|{turns}"), self.invent)
+        elif request.task == "refine":
             text = json.dumps({"corrections": self._refine(request.hints)})
         else:
             text = json.dumps(self._query(request.hints))
