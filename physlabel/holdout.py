@@ -14,9 +14,8 @@ import json
 from pathlib import Path
 from typing import Any, Iterable
 
-import pyarrow.parquet as pq
-
 from physlabel.errors import UserError
+from physlabel.shards import open_shard
 
 NAME = "ABO-500 test"
 METADATA_KEY = "physlabel_holdout"  # shard schema metadata: {"name": NAME, "items": [...]}
@@ -69,7 +68,7 @@ def items_in_shards(files: Iterable[Path]) -> set[str]:
     """Union of the hold-out lists the shards carry."""
     items: set[str] = set()
     for path in files:
-        raw = (pq.read_schema(path).metadata or {}).get(METADATA_KEY.encode())
+        raw = (open_shard(path).schema_arrow.metadata or {}).get(METADATA_KEY.encode())
         if raw:
             items.update(json.loads(raw.decode()).get("items") or [])
     return items
@@ -79,7 +78,7 @@ def held_out_rows(files: Iterable[Path], items: set[str]) -> dict[str, list[str]
     """{file name: sorted object ids of held-out items in it} (object_id column only)."""
     found: dict[str, list[str]] = {}
     for path in files:
-        ids = set(pq.read_table(path, columns=["object_id"]).column("object_id").to_pylist())
+        ids = {o for batch in open_shard(path).iter_batches(columns=["object_id"]) for o in batch.column(0).to_pylist()}
         hits = sorted(o for o in ids if item_id(o) in items)
         if hits:
             found[Path(path).name] = hits

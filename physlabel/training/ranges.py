@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
+
+from physlabel.shards import open_shard
 
 # Dense targets as decode_row / the predictor name them, in physical units.
 DENSE = ("friction", "shore", "youngs_modulus", "density")
@@ -25,7 +26,7 @@ def training_ranges(files: list[Path], split: str | None = None) -> dict[str, An
     hi = {k: -math.inf for k in lo}
     rows = 0
     for path in files:
-        pf = pq.ParquetFile(path)
+        pf = open_shard(path)  # a damaged file stops training, naming it
         columns = [c for c in (*DENSE, "mass_kg", "split") if c in pf.schema_arrow.names]
         for batch in pf.iter_batches(columns=columns, batch_size=1024):
             table = batch.to_pydict()
