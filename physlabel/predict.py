@@ -317,7 +317,7 @@ def render_panel(rgb: np.ndarray, pred: Prediction, regions: np.ndarray, summary
     mode = pred.preprocess.get("mode")
     notes = [((0, 0, 0), f"preprocess: {'centre crop (boxed; maps NaN outside it)' if mode == 'crop' else 'padded to a square'}")] \
         if mode else []
-    notes += [((200, 0, 0), f"out of training range: {w_}") for w_ in summary.get("warnings", [])]
+    notes += [((200, 0, 0), f"warning: {w_}") for w_ in summary.get("warnings", [])]
     if notes:
         strip = np.full((18 * len(notes) + 6, panel.shape[1], 3), 255, np.uint8)
         for i, (colour, text) in enumerate(notes):
