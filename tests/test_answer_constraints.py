@@ -42,7 +42,7 @@ def test_the_part_regex_takes_every_compact_answer_and_nothing_with_free_whitesp
         assert validate_part_answer(text, VOCAB, 0.0).answer is not None
         assert not pattern.fullmatch(json.dumps(answer))  # ", " and ": " are not allowed
         assert not pattern.fullmatch(text[:-1] + "\n}")
-    for bad in ({"material": "unobtainium"}, {"shore_min": 101}, {"shore_scale": "B"}, {"confidence": 1.5}):
+    for bad in ({"material": "unobtainium"}, {"shore_max": 101}, {"shore_scale": "B"}, {"confidence": 1.5}):
         assert not pattern.fullmatch(_compact({**_random_answer(rng), **bad}))
 
 
@@ -59,16 +59,56 @@ def test_the_corrections_regex_is_bounded_and_takes_what_the_parser_takes():
     assert max_answer_chars(schema) == len(longest)
 
 
-def test_gbnf_defines_every_rule_it_uses_and_only_compact_literals():
+def _gbnf_as_regex(grammar: str) -> re.Pattern:
+    """Our grammars are regular (one rule of literals, digit classes, ( | ) ? *): read the
+    GBNF back as a Python regex, to check what it admits on its own terms."""
+    body = grammar.strip().split(" ::= ", 1)[1]
+    tokens = re.findall(r'"(?:\\.|[^"\\])*"|\[[^\]]*\]|[()|?*]|\S+', body)
+    out = []
+    for tok in tokens:
+        if tok.startswith('"'):
+            out.append(re.escape(json.loads(tok)))
+        elif tok.startswith("[") or tok in "()|?*":
+            out.append(tok)
+        else:
+            raise AssertionError(f"unexpected GBNF token {tok!r}")
+    return re.compile("".join(out))
+
+
+def test_gbnf_admits_the_same_compact_answers_and_no_whitespace():
     grammar = gbnf(part_schema(VOCAB))
-    rules = dict(line.split(" ::= ", 1) for line in grammar.strip().splitlines())
-    assert "root" in rules
-    for body in rules.values():
-        for name in re.findall(r"(?<![\"\w-])(root[\w-]*)", re.sub(r'"(\\.|[^"\\])*"', "", body)):
-            assert name in rules, name
-    literals = [json.loads(m.group(0)) for m in re.finditer(r'"(\\.|[^"\\])*"', grammar)]
-    assert not any(c in lit for lit in literals for c in " \n\t\r")  # no free whitespace anywhere
-    assert rules["root-material"] == " | ".join(json.dumps(json.dumps(m)) for m in VOCAB)
+    assert grammar.count("::=") == 1 and grammar.startswith("root ::= ")
+    pattern = _gbnf_as_regex(grammar)
+    rng = random.Random(1)
+    for _ in range(200):
+        answer = _random_answer(rng)
+        assert pattern.fullmatch(_compact(answer)), answer
+        assert not pattern.fullmatch(json.dumps(answer))
+    assert not pattern.fullmatch(_compact({**_random_answer(rng), "shore_min": 70, "shore_max": 60}))
+    corrections = _gbnf_as_regex(gbnf(refine_schema(VOCAB, ["V0"], max_part=3, max_items=2)))
+    assert corrections.fullmatch('{"corrections":[{"view":"V0","part":3,"material":"wood"}]}')
+    assert not corrections.fullmatch('{"corrections":[{"view":"V0","part":4,"material":"wood"}]}')
+
+
+@pytest.mark.parametrize("lo,hi", [(0, 0), (0, 9), (0, 100), (1, 12), (7, 7), (13, 87), (19, 200), (67, 100),
+                                   (99, 1000), (250, 999)])
+def test_integer_patterns_match_exactly_the_range(lo, hi):
+    from physlabel.vlm.constrain import _regex_digits, integer_patterns
+
+    pattern = re.compile("|".join(_regex_digits(p) for p in integer_patterns(lo, hi)))
+    admitted = {v for v in range(0, 1100) if pattern.fullmatch(str(v))}
+    assert admitted == set(range(lo, hi + 1))
+    assert not pattern.fullmatch("0" + str(lo))  # no leading zeros
+
+
+def test_the_regex_keeps_shore_min_at_or_below_shore_max():
+    pattern = re.compile(compact_regex(part_schema(VOCAB)))
+    base = {"material": "wood", "shore_scale": "D", "confidence": 0.5}
+    for lo, hi in [(0, 0), (0, 100), (56, 67), (100, 100), (9, 10)]:
+        assert pattern.fullmatch(_compact({"material": "wood", "shore_scale": "D", "shore_min": lo, "shore_max": hi,
+                                           "confidence": 0.5}))
+    for lo, hi in [(67, 56), (100, 99), (1, 0), (10, 9)]:
+        assert not pattern.fullmatch(_compact({**base, "shore_min": lo, "shore_max": hi}))
 
 
 def test_max_tokens_comes_from_the_longest_answer():
