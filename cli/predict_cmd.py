@@ -5,7 +5,7 @@ import json
 
 import click
 
-from physlabel.cli.common import quiet_option
+from physlabel.cli.common import device_option, json_option, quiet_option
 
 preprocess_option = click.option(
     "--preprocess", type=click.Choice(["crop", "pad"]), default="crop", show_default=True,
@@ -27,8 +27,8 @@ def _fail_if(failed: int, total: int, what: str) -> None:
               help="One folder per image (its stem, with parent folders when stems repeat): maps.npz, panel.png, summary.json.")
 @preprocess_option
 @click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True)
-@click.option("--device", default="auto", show_default=True, help="auto (cuda when present), cpu, cuda:0, ...")
-@click.option("--json", "as_json", is_flag=True, help="Print the summaries as JSON.")
+@device_option()
+@json_option(help="Print the summaries as JSON.")
 @quiet_option
 def predict(images, run, out_dir, preprocess, batch_size, device, as_json, quiet):
     """Predict dense friction, Shore hardness, Young's modulus and density maps, the object
@@ -66,8 +66,8 @@ def predict(images, run, out_dir, preprocess, batch_size, device, as_json, quiet
               help="CSV of sparse measurements (image,x,y,property,value,scale); see docs/predict.md.")
 @preprocess_option
 @click.option("--batch-size", type=click.IntRange(1), default=8, show_default=True)
-@click.option("--device", default="auto", show_default=True)
-@click.option("--json", "as_json", is_flag=True, help="JSON instead of the markdown tables.")
+@device_option()
+@json_option(help="JSON instead of the markdown tables.")
 @click.option("--report", "report_path", type=click.Path(dir_okay=False), default=None,
               help="Also write the JSON report to this file.")
 @quiet_option
