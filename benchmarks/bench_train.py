@@ -5,6 +5,14 @@ cache; cache) and prints the mean epoch time after the first epoch (the cached r
 epoch fills the cache) and the ratio.
 
     .venv/bin/python benchmarks/bench_train.py [--images 64] [--crop 56] [--epochs 3]
+
+`--views-ablation N` instead trains the tiny model (trainable backbone) on multi-view
+synthetic shards (`--images` objects x N views each) three times, with the same images per
+step: one view per sample (batch 2N), N views per sample with causal (StreamVGGT) and with
+full (VGGT) attention across them (batch 2); it prints the single-view validation figures
+of the last epoch of each (docs/training.md, "Several views per sample").
+
+    .venv/bin/python benchmarks/bench_train.py --views-ablation 4 --images 48 --crop 42 --epochs 8
 """
 from __future__ import annotations
 
@@ -28,7 +36,10 @@ def main() -> None:
     ap.add_argument("--depth", type=int, default=CONFIGS["tiny"].depth, help="aggregator depth of the tiny backbone")
     ap.add_argument("--num-workers", type=int, default=0)
     ap.add_argument("--json-out", default=None, help="also write the figures as JSON (benchmarks/run_all.py)")
+    ap.add_argument("--views-ablation", type=int, default=0, metavar="N", help="one view vs N views per sample")
     args = ap.parse_args()
+    if args.views_ablation:
+        return views_ablation(args)
     mcfg = CONFIGS["tiny"].replace(backbone_train="frozen", depth=args.depth)
     with tempfile.TemporaryDirectory() as tmp:
         data = write_synthetic_shards(Path(tmp) / "data", train=args.images, validation=0,
@@ -54,6 +65,34 @@ def main() -> None:
         if args.json_out:
             Path(args.json_out).write_text(json.dumps({"epoch_s_no_cache": off, "epoch_s_cache": on, "ratio": off / on,
                                                        "crop": args.crop, "depth": args.depth, "images": args.images}))
+
+
+def views_ablation(args: argparse.Namespace) -> None:
+    n = args.views_ablation
+    keys = ("val_nmae", "baseline_nmae", "val_friction_ade", "val_hardness_ade", "val_youngs_modulus_alde",
+            "val_density_alde", "val_mass_alde")
+    with tempfile.TemporaryDirectory() as tmp:
+        data = write_synthetic_shards(Path(tmp) / "data", train=args.images, validation=max(4, args.images // 3),
+                                      size=args.crop + 6, seed=0, views=n)
+        rows = {}
+        for label, views, attention in (("1 view", 1, "causal"), (f"{n} views, causal", n, "causal"),
+                                        (f"{n} views, full", n, "full")):
+            cfg = TrainConfig(crop=args.crop, epochs=args.epochs, num_workers=args.num_workers, progress=False,
+                              lr=2e-3, batch_size=2 * n // views, views_per_sample=views)
+            t0 = time.perf_counter()
+            rec = train(data, Path(tmp) / f"run-{views}-{attention}", train_config=cfg, report=lambda s: None,
+                        model_config=CONFIGS["tiny"].replace(global_attention=attention))
+            rows[label] = {**{k: rec.get(k) for k in keys}, "s": time.perf_counter() - t0}
+            print(label, {k: round(v, 4) for k, v in rows[label].items() if v is not None}, flush=True)
+        print(f"\n{args.images} objects x {n} views ({max(4, args.images // 3)} validation objects), crop {args.crop}, "
+              f"{args.epochs} epochs, {2 * n} images per step; validation one view at a time")
+        print("| run | val nMAE | baseline | friction ADE | Shore ADE | E ALDE | density ALDE | mass ALDE | s |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for label, r in rows.items():
+            print(f"| {label} | " + " | ".join("-" if r[k] is None else f"{r[k]:.3f}" for k in keys)
+                  + f" | {r['s']:.0f} |")
+        if args.json_out:
+            Path(args.json_out).write_text(json.dumps(rows))
 
 
 if __name__ == "__main__":
