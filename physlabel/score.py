@@ -80,9 +80,24 @@ def score_segmentation(ws: Workspace) -> dict[str, Any] | None:
                            "(failed views 0); parts per gt part: all predicted over all ground-truth parts"}
 
 
+def _vote_materials(ws: Workspace, object_id: str) -> dict[tuple[str, int], str]:
+    """(view, part) -> material of the refine stage's vote before any composite correction
+    (records without `vote_labels` predate it: their labels when no correction was made)."""
+    record = ws.read_record("refine", object_id) or {}
+    labels = record.get("vote_labels")
+    if labels is None:
+        if (record.get("composite") or {}).get("corrections"):
+            return {}
+        labels = record.get("labels", [])
+    return {(l["view"], int(l["part"])): l["material"] for l in labels if l.get("material")}
+
+
 def score_materials(ws: Workspace) -> dict[str, Any] | None:
-    """Part-material accuracy of raw (accepted query answers) and refined labels."""
-    stats = {s: collections.Counter() for s in ("raw", "refined")}
+    """Part-material accuracy of raw (accepted query answers), vote (the cross-view vote
+    alone: the headline, it needs no oracle) and refined labels (after the composite; with
+    the mock backend its corrections come from ground truth, which the section says)."""
+    stats = {s: collections.Counter() for s in ("raw", "vote", "refined")}
+    mock_composite = False
     for object_id, record, view, gt in _gt_views(ws):
         gt_material = {int(k): v["material"] for k, v in record["gt"]["parts"].items()}
         try:
@@ -90,23 +105,33 @@ def score_materials(ws: Workspace) -> dict[str, Any] | None:
         except ItemError:
             continue
         truth = majority_gt_material(gt, pred, gt_material)
-        for source, stage in (("raw", "query"), ("refined", "refine")):
+        for source, stage in (("raw", "query"), ("vote", "refine"), ("refined", "refine")):
             if not ws.has_record(stage, object_id):
                 continue
-            labels = part_labels(ws, object_id, source)
+            if source == "vote":
+                labels = _vote_materials(ws, object_id)
+            else:
+                labels = {k: v.material for k, v in part_labels(ws, object_id, source).items()}
+            if source == "refined":
+                rec = ws.read_record("refine", object_id) or {}
+                mock_composite |= bool(rec.get("mock")) and (rec.get("composite") or {}).get("status") == "ok"
             for pid, material in truth.items():
                 stats[source]["parts"] += 1
                 label = labels.get((view["name"], pid))
                 if label is None:
                     continue
                 stats[source]["labelled"] += 1
-                stats[source]["correct"] += label.material == material
-    out = {}
+                stats[source]["correct"] += label == material
+    out: dict[str, Any] = {}
     for source, c in stats.items():
         if c["parts"]:
             out[source] = {"accuracy": c["correct"] / c["labelled"] if c["labelled"] else None,
                            "accuracy_over_all_parts": c["correct"] / c["parts"],
                            "coverage": c["labelled"] / c["parts"], "parts": c["parts"]}
+    if "vote" in out:
+        out["headline"] = "vote: cross-view vote alone (no composite correction, no oracle)"
+    if "refined" in out and mock_composite:
+        out["refined"]["composite"] = "mock: corrections read from ground truth (an oracle, not a model)"
     return out or None
 
 

@@ -143,3 +143,93 @@ def test_refine_cli(cli_run, synth_src, tmp_path):
     cli_run("query", ws.root, "--noise", "0.3", "-q")
     result = cli_run("refine", ws.root, "-q", "--preview")
     assert "refine:" in result.output and f"{len(ws.object_ids())} done" in result.output
+
+
+def _synth_views(src, object_id):
+    """ViewParts of one synth object with its ground-truth part maps as the segmentation."""
+    import numpy as np
+    from PIL import Image
+
+    from physlabel.refine.correspondence import ViewParts
+
+    root = src / object_id
+    cams = json.loads((root / "cameras.json").read_text())["views"]
+    out = []
+    for name, cam in sorted(cams.items()):
+        out.append(ViewParts(name=name, parts=np.asarray(Image.open(root / "gt" / "parts" / f"{name}.png")).astype(np.int32),
+                             rgb=np.asarray(Image.open(root / f"{name}.png").convert("RGB")),
+                             depth=np.load(root / "depth" / f"{name}.npy"), K=np.asarray(cam["K"]),
+                             c2w=np.asarray(cam["c2w"])))
+    return out
+
+
+def _largest_part(view):
+    import numpy as np
+
+    counts = np.bincount(view.parts.ravel())
+    counts[0] = 0
+    return int(np.argmax(counts))
+
+
+def test_a_part_split_in_one_view_joins_its_track_with_every_piece(synth_src):
+    import numpy as np
+
+    from physlabel.refine.correspondence import build_tracks
+
+    views = _synth_views(synth_src, "obj_00000")
+    first = views[0]
+    part = _largest_part(first)
+    ys, xs = np.nonzero(first.parts == part)
+    piece = int(first.parts.max()) + 1
+    first.parts[ys[xs > np.median(xs)], xs[xs > np.median(xs)]] = piece  # right half: a second piece
+    tracks = build_tracks(views).track_of()
+    assert tracks[(first.name, part)] == tracks[(first.name, piece)]
+    others = [(v.name, part) for v in views[1:] if (v.parts == part).sum() > 50]
+    assert others and all(tracks[m] == tracks[(first.name, part)] for m in others)
+
+
+def test_an_under_segmented_region_does_not_join_two_parts(synth_src):
+    import numpy as np
+
+    from physlabel.refine.correspondence import build_tracks
+
+    views = _synth_views(synth_src, "obj_00000")
+    first = views[0]
+    ids = [int(p) for p in np.unique(first.parts) if p > 0]
+    a, b = sorted(ids, key=lambda p: -(first.parts == p).sum())[:2]
+    first.parts[first.parts == b] = a  # one region over two parts in the first view only
+    tracks = build_tracks(views).track_of()
+    both = [v for v in views[1:] if (v.parts == a).sum() > 50 and (v.parts == b).sum() > 50]
+    assert both and all(tracks[(v.name, a)] != tracks[(v.name, b)] for v in both)
+
+
+def test_correlated_mock_noise_repeats_the_wrong_answer_in_every_view():
+    from physlabel.vlm.mock import MockBackend
+
+    def answers(corr):
+        mock = MockBackend(noise=0.5, noise_correlation=corr, seed=3)
+        return [[mock._query({"key": f"obj/{v:03d}/{p}", "truth": "wood", "truth_shore": 40.0 + p})["material"]
+                 for v in range(6)] for p in range(40)]
+
+    correlated, independent = answers(1.0), answers(0.0)
+    assert all(len(set(views)) == 1 for views in correlated)  # one draw per ground-truth part
+    assert any(len(set(views)) > 1 for views in independent)
+    wrong = sum(views[0] != "wood" for views in correlated)
+    assert 0 < wrong < 40
+    assert "noise_correlation" in MockBackend.identity_options
+
+
+def test_score_heads_with_the_vote_and_flags_the_oracle_composite(synth_src, tmp_path):
+    ws = _ws(synth_src, tmp_path / "ws")
+    run_stage(ws, QueryStage(backend="mock", backend_options={"noise": 0.3, "seed": 5}), progress=False)
+    run_stage(ws, RefineStage(backend="mock", backend_options={"refine_noise": 0.0}), progress=False)
+    rec = ws.read_record("refine", ws.object_ids()[0])
+    assert rec["vote_labels"] and all(set(l) == {"view", "part", "material"} for l in rec["vote_labels"])
+    acc = score_materials(ws)
+    assert acc["headline"].startswith("vote")
+    assert "ground truth" in acc["refined"]["composite"]
+    # the composite (an oracle here) corrects what the vote left wrong: refined differs from the vote
+    assert acc["refined"]["accuracy"] != acc["vote"]["accuracy"]
+    run_stage(ws, RefineStage(backend="mock", composite=False), force=True, progress=False)
+    acc = score_materials(ws)
+    assert acc["vote"]["accuracy"] == acc["refined"]["accuracy"] and "composite" not in acc["refined"]

@@ -17,6 +17,7 @@ SAMPLES_PER_PART = 1500
 DEPTH_TOLERANCE = 0.03  # relative: reprojected depth within 3 % of the other view's depth
 MIN_OVERLAP = 0.25  # geometric edges weaker than this (in the stronger direction) are no evidence
 MAX_APPEARANCE_COST = 0.35
+JOIN_SHARE = 0.6  # a track that lies this much on another is a piece of its part (join_pieces)
 
 
 @dataclass
@@ -133,12 +134,54 @@ def build_tracks(views: list[ViewParts], *, seed: int = 0) -> Tracks:
                 weight = max(frac, back) if min(frac, back) >= 0.1 else 0.0
                 if weight >= MIN_OVERLAP:
                     edges.append((weight, (an, p), (bn, q)))
+        members = join_pieces(_merge(nodes, edges), overlaps)
         method = "geometric"
     else:
         edges = _appearance_edges(views)
+        members = _merge(nodes, edges)
         method = "appearance"
-    return Tracks(members=_merge(nodes, edges), method=method,
+    return Tracks(members=members, method=method,
                   edges=[{"a": list(a), "b": list(b), "weight": round(w, 4)} for w, a, b in sorted(edges, reverse=True)])
+
+
+def _lies_on(small: list[tuple[str, int]], big: list[tuple[str, int]], on: dict) -> float:
+    """Mean over (member x of `small`, view u where `big` has members, u != x's view, x seen
+    in u) of the share of x's samples that land on `big`'s members in u."""
+    big_in: dict[str, set[int]] = {}
+    for v, q in big:
+        big_in.setdefault(v, set()).add(q)
+    shares = []
+    for v, p in small:
+        for u, qs in big_in.items():
+            if u != v and (v, p, u) in on:
+                shares.append(sum(f for q, f in on[(v, p, u)].items() if q in qs))
+    return float(np.mean(shares)) if shares else 0.0
+
+
+def join_pieces(tracks: list[list[tuple[str, int]]], overlaps: dict) -> list[list[tuple[str, int]]]:
+    """Second pass: a physical part split into several pieces in one view. The first pass
+    puts one piece per view in a track; the other pieces end in tracks of their own that
+    lie on it (their samples land on its members in the other views). A track joins the
+    one it lies on by at least JOIN_SHARE; a piece of another part that only an
+    under-segmented region of one view covers lies on it in that view alone and stays out."""
+    on: dict[tuple[str, int, str], dict[int, float]] = {}
+    for (an, p, bn, q), frac in overlaps.items():
+        on.setdefault((an, p, bn), {})[q] = frac
+    tracks = [list(t) for t in tracks]
+    for _ in range(len(tracks)):
+        best, pair = JOIN_SHARE, None
+        for i, small in enumerate(tracks):
+            for j, big in enumerate(tracks):
+                if i != j and len(small) <= len(big):
+                    share = _lies_on(small, big, on)
+                    if share >= best:
+                        best, pair = share, (i, j)
+        if pair is None:
+            break
+        i, j = pair
+        tracks[j] = sorted(tracks[j] + tracks[i])
+        del tracks[i]
+    return sorted(tracks, key=lambda g: g[0])
 
 
 def _merge(nodes: list[tuple[str, int]], edges: list[tuple[float, tuple[str, int], tuple[str, int]]]) -> list[list[tuple[str, int]]]:

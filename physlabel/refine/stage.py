@@ -73,9 +73,13 @@ class RefineStage(VLMStage):
                 composite_info = {"status": "disabled"}
         # Without corrections (call failed, answer unusable, disabled) the vote still decides.
         labels, summaries = vote(tracks.members, raw, corrections, ws.materials, refined=len(views) > 1)
+        # the vote alone, before any correction: what needs no model beyond the query (score)
+        voted = labels if not corrections else vote(tracks.members, raw, {}, ws.materials, refined=len(views) > 1)[0]
         if self.preview:
             self._write_preview(ws, object_id, views, labels)
-        record = {"labels": labels, "tracks": summaries, "correspondence": {"method": tracks.method,
+        record = {"labels": labels, "vote_labels": [{"view": l["view"], "part": l["part"], "material": l["material"]}
+                                                    for l in voted],
+                  "tracks": summaries, "correspondence": {"method": tracks.method,
                   "edges": tracks.edges[:500]}, "composite": composite_info, "mock": self.is_mock}
         if composite_info["status"] == "failed" and composite_info.get("error_kind") in TRANSIENT_KINDS:
             # kept with the vote's labels, and asked again by the next run (runner: `incomplete`)

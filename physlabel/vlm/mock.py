@@ -8,6 +8,12 @@ Without ground truth it answers by a simple colour rule. On the refine task it r
 the labels that disagree with the truth, missing each with probability `refine_noise`.
 On the ask and describe tasks it answers from the region table in hints["table"]
 (physlabel.ask.mock_answers), stating an invented mass with probability `invent`.
+
+Independent wrong answers per view are a cross-view vote's best case. With
+`noise_correlation` c, each query answer follows with probability c one draw shared by all
+views of its ground-truth part (keyed by object, true material and true Shore reading, which
+the query hints carry): right in all of them or wrong with the same material in all of
+them; otherwise it draws on its own. The share of wrong answers stays `noise`.
 """
 from __future__ import annotations
 
@@ -34,12 +40,14 @@ LOOKALIKES = {
 
 class MockBackend:
     name = "mock"
-    identity_options = ("noise", "refine_noise", "seed", "low_confidence_rate")  # base.backend_identity
+    identity_options = ("noise", "refine_noise", "seed", "low_confidence_rate", "noise_correlation")  # base.backend_identity
 
     def __init__(self, *, table: MaterialTable | None = None, noise: float = 0.0, refine_noise: float = 0.05,
-                 low_confidence_rate: float = 0.03, seed: int = 0, model: str = "mock-vlm", invent: float = 0.0):
-        if not 0 <= noise <= 1 or not 0 <= refine_noise <= 1 or not 0 <= invent <= 1:
+                 low_confidence_rate: float = 0.03, seed: int = 0, model: str = "mock-vlm", invent: float = 0.0,
+                 noise_correlation: float = 0.0):
+        if not all(0 <= x <= 1 for x in (noise, refine_noise, invent, noise_correlation)):
             raise ValueError("noise must lie in [0, 1]")
+        self.noise_correlation = noise_correlation  # query: share of answers drawn once per ground-truth part
         self.invent = invent  # ask/describe: probability of an answer that states a number not in the table
         self.table = table or load_table()
         self.noise, self.refine_noise = noise, refine_noise
@@ -50,7 +58,7 @@ class MockBackend:
 
     def params(self) -> dict[str, Any]:
         return {"noise": self.noise, "refine_noise": self.refine_noise, "seed": self.seed,
-                "low_confidence_rate": self.low_confidence_rate}
+                "low_confidence_rate": self.low_confidence_rate, "noise_correlation": self.noise_correlation}
 
     def cache_extras(self, request: VLMRequest) -> Any:
         """The mock answers from its hints (truth, item key), so they belong in the cache key."""
@@ -82,8 +90,12 @@ class MockBackend:
         rng = self._rng("query", str(hints.get("key", "")))
         truth = hints.get("truth")
         if truth in self.table.by_name:
-            wrong = rng.random() < self.noise
-            material = self._wrong(truth, rng) if wrong else truth
+            draw = rng
+            if self.noise_correlation and rng.random() < self.noise_correlation:
+                part = f"{str(hints.get('key', '')).split('/')[0]}|{truth}|{hints.get('truth_shore')}"
+                draw = self._rng("query-part", part)  # the same draw in every view of the part
+            wrong = draw.random() < self.noise
+            material = self._wrong(truth, draw) if wrong else truth
             confidence = rng.uniform(0.5, 0.9) if wrong else rng.uniform(0.6, 0.98)
         else:
             material, confidence = colour_rule(hints.get("mean_rgb", (128, 128, 128))), 0.6
