@@ -100,7 +100,8 @@ def describe(images, out, prompt_version, run, preprocess, segment_backend, sam2
             records.append({"image": str(path), "error": str(exc)})
             continue
         atomic_write_text(dest / "caption.txt", reply.text + "\n")
-        record = {"image": str(path), "out": str(dest), "caption": reply.text, **reply.to_json(),
+        answer = reply.to_json()
+        record = {"image": str(path), "out": str(dest), "caption": answer.pop("text"), **answer,
                   "model": client.identity, "prompt_version": prompt_version}
         atomic_write_json(dest / "describe.json", record)
         records.append(record)

@@ -104,7 +104,21 @@ def test_grounding_accepts_the_tables_numbers_in_every_unit(table):
     assert mark(text, g) == text
 
 
+@pytest.mark.parametrize("text", [
+    "The mug looks ceramic (region 1), with a Shore D hardness of 92 (range D 89–95) and a density of about "
+    "2.4 g/cm³. The handle (region 2) is softer, Shore A 60, with the highest friction (μ ≈ 0.80).",
+    "**Mass:** 0.35 kg\n- Region 1: Shore hardness: 92, friction: 0.45, E = 3.2 × 10⁹ Pa, ρ = 2,400 kg/m³",
+    "a 0.35-kg mug; density 1.1 g per cubic centimetre in region 2; D89–D95 on region 1; between 0.41 and 0.49",
+    "| region | material | friction | Shore |\n|---|---|---|---|\n| 1 | plastic | 0.45 | D 92 |\n| 2 | rubber | 0.80 | A 60 |",
+])
+def test_grounding_reads_model_style_text(table, text):
+    g = check(text, table)
+    assert g.ok and len(g.mentions) >= 4, [(m.text, m.reason) for m in g.mentions]
+
+
 @pytest.mark.parametrize("claim, reason", [
+    ("- Region 1: Shore hardness: 92\n- Region 2: Shore hardness: 70", "not a number of region 2"),
+    ("Its friction lies between 0.41 and 0.62.", "not a range"),
     ("The object weighs 1.2 kg.", "not a number of the table"),
     ("It weighs 0.38 kg.", "not a number"),  # 8.6 % off: outside the 5 %
     ("Region 1 has a density of 7.8 g/cm³.", "not a number of region 1"),
@@ -214,3 +228,55 @@ def test_mock_invented_mass_is_caught_and_cached(tmp_path, table):
     assert again.text == reply.text and all(t["cached"] for t in again.tries)
     honest = Conversation(_mock_client(tmp_path), _subject(table)).ask("How heavy is it?")
     assert honest.grounded and not honest.tries[0]["cached"]  # another backend setting, another cache entry
+
+
+def test_local_backend_sends_the_conversation_with_the_images_in_the_first_question(tmp_path, table):
+    transformers = pytest.importorskip("transformers")
+    pytest.importorskip("torchvision")
+    if not hasattr(transformers, "Qwen2_5_VLForConditionalGeneration"):
+        pytest.skip("transformers without Qwen2.5-VL")
+    from physlabel.vlm.local import LocalBackend
+    from physlabel.vlm.tiny import build_tiny_qwen
+
+    build_tiny_qwen(tmp_path / "qwen")
+    local = LocalBackend(model=str(tmp_path / "qwen"), device="cpu", max_new_tokens=6)
+    from physlabel.vlm.client import VLMClient
+
+    chat = Conversation(VLMClient(local, None, prompt_version="ask_v1", answer_retries=0), _subject(table))
+    for question in ("How heavy is it?", "And region 2?"):
+        assert isinstance(chat.ask(question).answer, str)
+    request = VLMRequest(images=_subject(table).images, mime="image/png", prompt="third", schema=None, task="ask",
+                         messages=[{"role": "system", "content": chat.system}] + chat.history)
+    text = local.tokenizer.decode(local.encode(request)["input_ids"][0])
+    turns = re.findall(r"<\|im_start\|>(\w+)\n", text)
+    assert turns == ["system", "user", "assistant", "user", "assistant", "user", "assistant"]
+    starts = [m.start() for m in re.finditer(r"<\|im_start\|>", text)]
+    vision = [m.start() for m in re.finditer(r"<\|vision_start\|>", text)]
+    assert len(vision) == 2 and all(starts[1] < v < starts[2] for v in vision)  # both images, first question only
+    assert "How heavy is it?" in text and text.rstrip().endswith("<|im_start|>assistant")
+
+
+def test_sam2_regions_come_from_the_segment_stages_backend(monkeypatch, table):
+    """--segment-backend sam2: the segment stage's SAM2 backend and its clean-up make the regions."""
+    from physlabel.predict import regions_of
+    from physlabel.segment import stage
+    from physlabel.segment.postprocess import masks_to_labels
+    from physlabel.segment.sam2 import Sam2Config
+
+    cfg = stage.SegmentConfig(sam2=Sam2Config(model="stub-sam2"))
+    left = np.zeros((H, W), bool)
+    left[:, :35] = True  # 30 of the object's 50 columns: the larger part, region 1
+    calls = []
+
+    def fake_sam2(rgb, fg, depth=None):
+        calls.append(rgb.shape)
+        return masks_to_labels([left & fg, ~left & fg], [0.9, 0.8], fg)
+
+    monkeypatch.setitem(stage._BACKEND_CACHE, ("sam2", cfg.sam2), fake_sam2)
+    pred, _ = _prediction(WIDE)
+    rgb = np.full((H, W, 3), 128, np.uint8)
+    parts = regions_of(rgb, pred.mask, cfg)
+    assert calls == [(H, W, 3)]
+    assert set(np.unique(parts[pred.mask])) == {1, 2} and (parts[:, :35][pred.mask[:, :35]] == 1).all()
+    sam2_table = build_table(pred, parts, load_table(), WIDE, segmenter=cfg.effective_backend)[0]
+    assert sam2_table["segmenter"] == "sam2" and [r["area_share"] for r in sam2_table["regions"]] == [0.6, 0.4]

@@ -24,7 +24,7 @@ import re
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from physlabel.ask.table import Fact, Spread, facts, show
+from physlabel.ask.table import Fact, Spread, facts
 
 REL = 0.05  # relative tolerance of a quoted number
 NOT_IN_TABLE = "ungrounded"  # the mark: "[ungrounded: 1.2 kg]"
@@ -42,10 +42,10 @@ _INV_CUBE = r"\s*(?:\^\s*-\s*3|⁻³|-3)"
 UNITS: list[tuple[re.Pattern, str, float]] = [(re.compile(p), q, f) for p, q, f in [
     (rf"g\s*/\s*(?:cm{_CUBE}|cc\b|m[lL]\b)", "density", 1000.0),
     (rf"g\s*(?:·|\s)\s*cm{_INV_CUBE}", "density", 1000.0),
-    (r"(?i:grams?\s+per\s+(?:cubic\s+centimet(?:er|re)|millilit(?:er|re)))", "density", 1000.0),
+    (r"(?:g|(?i:grams?))\s+(?i:per)\s+(?i:cubic\s+centimet(?:er|re)|millilit(?:er|re)|cm³|cm3|cc\b)", "density", 1000.0),
     (rf"kg\s*/\s*m{_CUBE}", "density", 1.0),
     (rf"kg\s*(?:·|\s)\s*m{_INV_CUBE}", "density", 1.0),
-    (r"(?i:kilograms?\s+per\s+cubic\s+met(?:er|re))", "density", 1.0),
+    (r"(?:kg|(?i:kilograms?))\s+(?i:per)\s+(?i:cubic\s+met(?:er|re)|m³|m3)", "density", 1.0),
     (r"(?i:GPa|gigapascals?)(?![A-Za-z])", "youngs_modulus", 1e9),
     (r"(?i:MPa|megapascals?)(?![A-Za-z])", "youngs_modulus", 1e6),
     (r"(?i:kPa|kilopascals?)(?![A-Za-z])", "youngs_modulus", 1e3),
@@ -67,7 +67,7 @@ UNITS: list[tuple[re.Pattern, str, float]] = [(re.compile(p), q, f) for p, q, f 
 ]]
 NOT_PREDICTED = ("volume", "length", "temperature")  # physical, but the table never has them
 # unitless numbers of a quantity: the units they may be meant in
-UNITLESS = {"mass": (1.0, 1e-3), "density": (1.0, 1000.0), "youngs_modulus": (1.0, 1e6, 1e9),
+UNITLESS = {"mass": (1.0, 1e-3), "density": (1.0, 1000.0), "youngs_modulus": (1.0, 1e3, 1e6, 1e9),
             "grip_force": (1.0,), "friction": (1.0,), "acceleration": (1.0,)}
 KEYWORDS = re.compile(r"(?P<shore>shore|hardness|durometer)|(?P<friction>friction|μ|\bmu\b|coefficient|slipper\w*)"
                       r"|(?P<mass>\bmass\w*|weigh\w*|heav\w*)|(?P<density>densit\w*|\bdense\b|ρ|\brho\b)"
@@ -79,7 +79,7 @@ PAREN_REF = re.compile(r"\((\d{1,2})\)")
 COUNT_AFTER = re.compile(r"\s*-?\s*(?:st|nd|rd|th|regions?|parts?|pieces?|legs?|fingers?|times|x\b|×|areas?|zones?|"
                          r"segments?|sides?|views?|images?|objects?|items?|materials?|colou?rs?|of\s+(?:them|the)|μ|mu\b)",
                          re.IGNORECASE)
-CLAUSE_END = re.compile(r"[.;:!?](?=\s|$)|\n")
+CLAUSE_END = re.compile(r"[.;!?](?=\s|$)|\n")  # not ":" ("Shore hardness: 92")
 SCALE_BEFORE = re.compile(r"(?:^|[\s(\[,;:/])(?:(?i:shore)[\s\-]*)?([AD])[\s\-]?$")
 SCALE_AFTER = re.compile(r"\s*\(?(?:(?i:on\s+the\s+)?(?i:shore)[\s\-]*([AD])\b|([AD])\s*(?i:scale)\b|\(([AD])\))")
 
@@ -131,9 +131,12 @@ def _number(match: re.Match) -> float:
     return value
 
 
+_UNIT_GAP = re.compile(r"[ \t\u00a0\u202f]*-?(?!\d)")  # "0.35 kg", "0.35kg", "a 0.35-kg mug"
+
+
 def _unit_at(text: str, pos: int) -> tuple[str, float, int] | None:
     """(quantity, factor, end) of a unit starting at `pos` (after optional spaces)."""
-    m = re.compile(r"[ \t\u00a0\u202f]*").match(text, pos)
+    m = _UNIT_GAP.match(text, pos)
     at = m.end() if m else pos
     for pattern, quantity, factor in UNITS:
         u = pattern.match(text, at)
@@ -247,22 +250,18 @@ def _tolerance(fact: Fact) -> float:
 
 
 def _readings(m: Mention) -> list[tuple[str, list[float]]]:
-    """(quantity, SI values) of every way the mention may be read."""
+    """(quantity, SI values) of every way the mention may be read; a bare number of unknown
+    quantity as any quantity in any unit the table is quoted in."""
     if m.quantity == "shore":
         if all(m.scales):
             return [("shore", [v + (100.0 if s == "D" else 0.0) for v, s in zip(m.values, m.scales)])]
         return [("shore", [v + offset for v in m.values]) for offset in (0.0, 100.0)]
+    if m.quantity == "unknown":
+        return [r for q in UNITLESS for r in _readings(Mention(m.start, m.end, m.text, q, m.values, unitless=True))] + \
+            _readings(Mention(m.start, m.end, m.text, "shore", m.values, scales=[None] * len(m.values)))
     if m.unitless and m.quantity in UNITLESS:
         return [(m.quantity, [v * f for v in m.values]) for f in UNITLESS[m.quantity]]
     return [(m.quantity, m.values)]
-
-
-def _display_value(fact: Fact) -> tuple[float, float]:
-    """A fact as the table shows it: (number, half its rounding step in those units)."""
-    text = show(fact.quantity, fact.value)[0]
-    number = float(re.findall(r"[\d.]+", text)[0])
-    scale = fact.value / number if number and fact.quantity not in ("shore",) else 1.0
-    return number, (fact.step / scale if scale else fact.step) / 2
 
 
 def check(text: str, table: dict[str, Any]) -> Grounding:
@@ -283,15 +282,6 @@ def _ground(m: Mention, all_facts: list[Fact], spreads: list[Spread]) -> None:
         m.reason = f"the table has no {m.quantity}"
         return
     allowed = (lambda f: f.region is None or f.region in m.regions) if m.regions else (lambda f: True)
-    if m.quantity == "unknown":  # a bare decimal: any number of the table, as the table shows it
-        for f in all_facts:
-            number, half = _display_value(f)
-            if allowed(f) and abs(m.values[0] - number) <= max(REL * abs(number), half) * (1 + 1e-9):
-                m.grounded, m.matched = True, [f.label]
-                m.flags = [f.flag] if f.flag else []
-                return
-        m.reason = "no number of the table"
-        return
     for quantity, values in _readings(m):
         found = _find(values, quantity, [f for f in all_facts if allowed(f)],
                       [s for s in spreads if not m.regions or s.region in m.regions])
