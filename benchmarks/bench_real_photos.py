@@ -1,0 +1,98 @@
+"""Real photos nobody here made: scikit-image's coffee cup and motorcycle, through ingest and
+segment without any mask, and the overlay sheet of docs/segment.md.
+
+    .venv/bin/pip install -e '.[photos]'      # scikit-image: this script and the docs only
+    .venv/bin/python benchmarks/bench_real_photos.py [--sheet docs/segment_real_photos.jpg]
+
+The coffee cup is a JPEG without alpha, mask or depth (the colour-only foreground). The
+motorcycle is the left image of scikit-image's stereo pair; its shipped disparity d becomes
+a depth map 1000 / d (scale does not matter), so it runs as an RGB-D view; its foreground
+without depth is shown beside. Each is segmented with the classical defaults and with
+--merge-threshold 40; printed: foreground share of the image and parts per view.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+
+def write_sources(src: Path) -> None:
+    import skimage.data
+
+    (src / "coffee").mkdir(parents=True)
+    Image.fromarray(skimage.data.coffee()).save(src / "coffee" / "000.jpg", quality=95)
+    left, _, disparity = skimage.data.stereo_motorcycle()
+    (src / "motorcycle" / "depth").mkdir(parents=True)
+    Image.fromarray(left).save(src / "motorcycle" / "000.png")
+    ok = np.isfinite(disparity) & (disparity > 0)
+    np.save(src / "motorcycle" / "depth" / "000.npy",
+            np.where(ok, 1000.0 / np.where(ok, disparity, 1), 0).astype(np.float32))
+
+
+def _tile(img: np.ndarray, text: str, width: int = 360) -> np.ndarray:
+    im = Image.fromarray(img).resize((width, round(width * img.shape[0] / img.shape[1])))
+    canvas = Image.new("RGB", (width, 260), (255, 255, 255))
+    canvas.paste(im, (0, 16))
+    ImageDraw.Draw(canvas).text((4, 2), text, fill=(0, 0, 0))
+    return np.asarray(canvas)
+
+
+def _dim(rgb: np.ndarray, fg: np.ndarray) -> np.ndarray:
+    out = rgb.copy()
+    out[~fg] = (out[~fg] * 0.25).astype(np.uint8)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sheet", default=None, help="write the overlay sheet here (JPEG)")
+    a = ap.parse_args()
+    from physlabel.imageio import read_label_png
+    from physlabel.segment.foreground import estimate_foreground
+    from physlabel.segment.preview import overlay
+
+    cli = [sys.executable, "-m", "physlabel.cli.main"]
+    settings = {"defaults": [], "--merge-threshold 40": ["--merge-threshold", "40"]}
+    with tempfile.TemporaryDirectory(prefix="bench_real_") as tmp:
+        src = Path(tmp) / "src"
+        write_sources(src)
+        parts_of = {}
+        for label, extra in settings.items():
+            ws = Path(tmp) / label.replace(" ", "_")
+            subprocess.run(cli + ["ingest", str(src), str(ws), "-q"], check=True, stdout=subprocess.DEVNULL)
+            subprocess.run(cli + ["segment", str(ws), "-q", *extra], check=True, stdout=subprocess.DEVNULL)
+            for name in ("coffee", "motorcycle"):
+                entry = json.loads((ws / "objects" / name / "segment.json").read_text())["views"]["000"]
+                fg = read_label_png(ws / "objects" / name / entry["foreground"]) > 0
+                parts = read_label_png(ws / "objects" / name / entry["parts"])
+                parts_of[(name, label)] = (fg, parts)
+                print(f"{name}, {label}: foreground {entry['foreground_source']} ({fg.mean():.3f} of the image), "
+                      f"{int(parts.max())} parts")
+        if a.sheet:
+            rows = []
+            for name, image in (("coffee", "coffee/000.jpg"), ("motorcycle", "motorcycle/000.png")):
+                rgb = np.asarray(Image.open(src / image).convert("RGB"))
+                fg = parts_of[(name, "defaults")][0]
+                how = "colour only (GrabCut)" if name == "coffee" else "depth from the shipped disparity"
+                row = [_tile(_dim(rgb, fg), f"{name}: estimated foreground, {how}")]
+                if name == "motorcycle":
+                    row.append(_tile(_dim(rgb, estimate_foreground(rgb)), "motorcycle: foreground without depth (GrabCut)"))
+                for label in settings:
+                    parts = parts_of[(name, label)][1]
+                    row.append(_tile(overlay(rgb, parts), f"{name}: classical {label}, {int(parts.max())} parts"))
+                while len(row) < 4:
+                    row.append(np.full_like(row[0], 255))
+                rows.append(np.concatenate(row, 1))
+            Image.fromarray(np.concatenate(rows, 0)).save(a.sheet, quality=85)
+            print(f"sheet: {a.sheet}")
+
+
+if __name__ == "__main__":
+    main()
