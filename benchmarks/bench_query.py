@@ -58,6 +58,8 @@ def main() -> None:
     from physlabel.stages.runner import run_stage
     from physlabel.vlm.client import VLMClient
 
+    RealPathStage = _real_path_stage()
+
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         build(tmp / "src", args.objects, args.views, args.size)
@@ -84,7 +86,7 @@ def main() -> None:
               f"ideal {ideal:.0f}/s; efficiency {rate / ideal:.3f} (target >= 0.90); done={report.counts['done']}")
 
         ws = fresh_workspace(tmp / "template", tmp / "ws_fixed")
-        stage = QueryStage(backend="mock")
+        stage = RealPathStage(backend="mock")
         stage._client = VLMClient(FixedAnswer(), None, prompt_version=stage.prompt_version)
         t0 = time.perf_counter()
         run_stage(ws, stage, progress=False)
@@ -94,6 +96,16 @@ def main() -> None:
         if args.json_out:
             Path(args.json_out).write_text(json.dumps({"parts_per_s": rate, "ideal_parts_per_s": ideal,
                                                        "efficiency": rate / ideal, "overhead_ms_per_part": per_part * 1000}))
+
+
+def _real_path_stage():
+    from physlabel.query.stage import QueryStage
+
+    class RealPath(QueryStage):
+        """The path a real model's queries take: no ground-truth hints (only the mock reads them)."""
+        is_mock = False
+
+    return RealPath
 
 
 class FixedAnswer:

@@ -20,7 +20,7 @@ from physlabel.errors import ItemError, TransientError, UserError
 from physlabel.fsutil import atomic_write_bytes
 from physlabel.imageio import load_mask, read_label_png, read_rgb
 from physlabel.labels import gt_truth_of_parts
-from physlabel.query.panels import PanelComposer, encode
+from physlabel.query.panels import PanelComposer
 from physlabel.identity import fingerprint
 from physlabel.vlm.base import TRANSIENT_KINDS, VLMRequest, backend_identity, build_backend
 from physlabel.vlm.cache import CallCache
@@ -147,8 +147,7 @@ class QueryStage(VLMStage):
             for pid in np.flatnonzero(counts).tolist():
                 if pid == 0:
                     continue
-                panels = composer.compose(pid)
-                data, mime = encode(panels, self.panel_format)
+                data, mime = composer.encoded(pid, self.panel_format)
                 if self.save_panels:
                     ext = "png" if self.panel_format == "png" else "jpg"
                     atomic_write_bytes(ws.object_dir(object_id) / "query" / f"{view['name']}_p{pid}.{ext}", data)
