@@ -85,7 +85,9 @@ def test_out_of_range_mass_and_region_are_flagged_in_the_table_and_the_caption(t
     reply = describe(_mock_client(tmp_path), _subject(table))
     assert reply.grounded
     note = reply.text.split("[flagged: ")[1]
-    assert "mass outside the training range" in note and "region 1 density: 100% of its pixels outside" in note
+    assert "mass outside the training range" in note
+    assert "region 1 outside the training range: density 100% of its pixels" in note
+    assert "region 2" not in note
 
 
 # --- grounding ------------------------------------------------------------------------------
@@ -211,11 +213,14 @@ def test_a_retry_that_corrects_the_number_is_grounded(tmp_path, table):
 
 def test_mock_conversation_keeps_earlier_turns_in_context(tmp_path, table):
     chat = Conversation(_mock_client(tmp_path), _subject(table))
-    grip = chat.ask("Where should a robot grip it?")
-    assert "region 2" in grip.text and "2.15 N" in grip.text and grip.grounded
+    made = chat.ask("What is it made of?")
+    assert "region 1 plastic (70%), region 2 rubber (30%)" in made.text
+    grip = chat.ask("Where should a robot grip it?")  # "it" is the object, not a region named before
+    assert grip.text.startswith("Grip it at region 2") and "2.15 N" in grip.text and grip.grounded
     follow = chat.ask("How hard is that region?")  # "that region": region 2, from the answer before
     assert follow.text.startswith("Region 2 (rubber") and "Shore A 60" in follow.text and follow.grounded
-    assert [t["question"] for t in chat.turns] == ["Where should a robot grip it?", "How hard is that region?"]
+    assert [t["question"] for t in chat.turns] == ["What is it made of?", "Where should a robot grip it?",
+                                                  "How hard is that region?"]
     fresh = Conversation(_mock_client(tmp_path), _subject(table)).ask("How hard is that region?")
     assert not fresh.text.startswith("Region 2")  # without the first turn there is no "that region"
 

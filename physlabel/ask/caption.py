@@ -14,7 +14,7 @@ from physlabel.vlm.prompts import render
 
 def table_flags(table: dict[str, Any]) -> list[str]:
     flags = [table["object"]["mass_flag"]] if table["object"].get("mass_flag") else []
-    return flags + [f["text"] for row in table["regions"] for f in row.get("flags", [])]
+    return flags + [row["flag"] for row in table["regions"] if row.get("flag")]
 
 
 def describe(client: VLMClient, subject: Subject, prompt_version: str = "describe_v1") -> Reply:

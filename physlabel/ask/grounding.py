@@ -73,7 +73,7 @@ KEYWORDS = re.compile(r"(?P<shore>shore|hardness|durometer)|(?P<friction>frictio
                       r"|(?P<mass>\bmass\w*|weigh\w*|heav\w*)|(?P<density>densit\w*|\bdense\b|ρ|\brho\b)"
                       r"|(?P<youngs_modulus>modul\w*|young\W?s?\b|stiff\w*)|(?P<grip_force>force\w*|newton\w*|squeez\w*)"
                       r"|(?P<acceleration>\bg\s*=\s*$)", re.IGNORECASE)
-REGION_REF = re.compile(r"(?i:\b(?:regions?|parts?|segments?|zones?)\s*#?\s*|#\s*)"
+REGION_REF = re.compile(r"(?i:\b(?:regions?|parts?|segments?|zones?)\s*[,:]?\s*#?\s*|#\s*)"
                         r"(\d+(?:\s*(?:,|and|&|or|to|–|-)\s*\d+)*)(?![\d.])")
 PAREN_REF = re.compile(r"\((\d{1,2})\)")
 COUNT_AFTER = re.compile(r"\s*-?\s*(?:st|nd|rd|th|regions?|parts?|pieces?|legs?|fingers?|times|x\b|×|areas?|zones?|"
@@ -147,10 +147,7 @@ def _unit_at(text: str, pos: int) -> tuple[str, float, int] | None:
 
 def _clauses(text: str) -> list[tuple[int, int]]:
     bounds, start = [], 0
-    for m in CLAUSE_END.finditer(text):
-        if m.start() > 0 and text[m.start()] == "." and m.start() + 1 < len(text) and text[m.start() - 1].isdigit() \
-                and text[m.start() + 1].isdigit():
-            continue
+    for m in CLAUSE_END.finditer(text):  # a decimal point is never followed by a space: not an end
         bounds.append((start, m.end()))
         start = m.end()
     bounds.append((start, len(text)))

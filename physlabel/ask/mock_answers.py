@@ -18,7 +18,8 @@ import numpy as np
 from physlabel.ask.table import show, show_range
 from physlabel.vlm.base import VLMRequest
 
-_FOLLOW_UP = re.compile(r"\b(it|its|that|this|there|the same)\b", re.IGNORECASE)
+# "it" is the object; these point at a region the conversation named before
+_FOLLOW_UP = re.compile(r"\b(?:that|this|the same)\s+(?:region|part|one)\b|\bthere\b", re.IGNORECASE)
 _REGION = re.compile(r"\bregion\s*#?\s*(\d+)", re.IGNORECASE)
 
 

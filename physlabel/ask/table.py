@@ -107,8 +107,12 @@ def _stats(values: np.ndarray) -> dict[str, float]:
     return {"median": round(float(med), 6), "p10": round(float(lo), 6), "p90": round(float(hi), 6)}
 
 
-def _flag_text(region: int, name: str, share: float, rng: list[float]) -> str:
-    return f"region {region} {LABELS[name]}: {share:.0%} of its pixels outside the training range {show_range(name, *rng)}"
+def region_flag(region: int, flags: list[dict[str, Any]]) -> str | None:
+    """One sentence for a region's out-of-range properties, or None."""
+    if not flags:
+        return None
+    shares = ", ".join(f"{LABELS[f['property']]} {f['share']:.0%}" for f in flags)
+    return f"region {region} outside the training range: {shares} of its pixels"
 
 
 def mass_flag(pred: Prediction) -> str | None:
@@ -146,11 +150,9 @@ def build_table(pred: Prediction, regions: np.ndarray, materials: MaterialTable,
         flags = []
         if train_ranges:
             _, report, _ = check_ranges(pred.maps, sel, pred.mass_kg, train_ranges)
-            for name, entry in report["maps"].items():
-                if entry["share"] > 0:
-                    flags.append({"property": name, "share": entry["share"], "range": entry["range"],
-                                  "text": _flag_text(new, name, entry["share"], entry["range"])})
-        row["flags"] = flags
+            flags = [{"property": name, "share": entry["share"], "range": entry["range"]}
+                     for name, entry in report["maps"].items() if entry["share"] > 0]
+        row["flags"], row["flag"] = flags, region_flag(new, flags)
         rows.append(row)
     best = min(rows, key=lambda r: r["grip_force"]["median"]) if rows else None
     mass_report = (pred.out_of_range or {}).get("mass") or {}
@@ -192,17 +194,14 @@ def facts(table: dict[str, Any]) -> tuple[list[Fact], list[Spread]]:
             fact("mass", end, None, "mass training range", flag)
     for row in table["regions"]:
         r = row["region"]
-        by_property = {f["property"]: f for f in row.get("flags", [])}
+        flagged = {f["property"] for f in row.get("flags", [])}
         for name in PROPERTIES:
             stats = row[name]
-            flag = by_property.get(name, {}).get("text")
+            flag = row.get("flag") if name in flagged else None
             fact(name, stats["median"], r, f"region {r} {LABELS[name]} median", flag)
             lo = fact(name, stats["p10"], r, f"region {r} {LABELS[name]} p{SPREAD[0]}", flag)
             hi = fact(name, stats["p90"], r, f"region {r} {LABELS[name]} p{SPREAD[1]}", flag)
             spreads.append(Spread(name, r, lo, hi))
-        for f in row.get("flags", []):
-            for end in f["range"]:
-                fact(f["property"], end, r, f"{LABELS[f['property']]} training range", f["text"])
     fact("acceleration", table["grasp"]["g"], None, "g in the grip-force formula")
     return out, spreads
 
@@ -226,7 +225,8 @@ def table_text(table: dict[str, Any]) -> str:
             shown = show(name, s["median"])[0]
             cells.append(f"{LABELS[name]} {shown} [{show_range(name, s['p10'], s['p90'])}]")
         lines.append(f"region {row['region']}: " + "; ".join(cells))
-        lines += [f"  flag: {f['text']}" for f in row.get("flags", [])]
+        if row.get("flag"):
+            lines.append(f"  flag: {row['flag']}")
     return "\n".join(lines)
 
 
