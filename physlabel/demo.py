@@ -136,7 +136,9 @@ def _html(ws, run: Path, scores: dict, metrics: dict, table: str, predictions: l
     parts.append("<h2>Pseudo-labels against ground truth</h2><table><tr><th>measure</th><th>value</th></tr>")
     rows = [("segmentation: mean best-match IoU", seg.get("mean_best_iou")),
             ("raw part-material accuracy (query)", (mat.get("raw") or {}).get("accuracy")),
-            ("refined part-material accuracy (refine)", (mat.get("refined") or {}).get("accuracy")),
+            ("<b>vote-only part-material accuracy (refine, no oracle)</b>", (mat.get("vote") or {}).get("accuracy")),
+            ("refined part-material accuracy (refine; the mock composite reads ground truth)",
+             (mat.get("refined") or {}).get("accuracy")),
             ("correspondence pair precision", corr.get("pair_precision")),
             ("correspondence pair recall", corr.get("pair_recall"))]
     parts.append("".join(f"<tr><td>{k}</td><td>{_fmt(v)}</td></tr>" for k, v in rows) + "</table>")

@@ -121,9 +121,10 @@ def backdrop_foreground(rgb: np.ndarray, *, threshold: float = 12.0, border: int
 
 
 # ----------------------------------------------------------------------------- depth
-def _fit_floor(P: np.ndarray, valid: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, float] | None:
-    """RANSAC plane (unit normal n towards the camera, offset d: n.p + d = height) through
-    the lower half of the view, where the floor or table is."""
+def _fit_floor(P: np.ndarray, valid: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, float, float] | None:
+    """RANSAC plane (unit normal n towards the camera, offset d: n.p + d = height, and the
+    inliers' median distance from it) through the lower half of the view, where the floor
+    or table is."""
     h = valid.shape[0]
     lower = valid.copy()
     lower[: h // 2] = False
@@ -153,18 +154,20 @@ def _fit_floor(P: np.ndarray, valid: np.ndarray, rng: np.random.Generator) -> tu
     d = -float(n @ centre)
     if d < 0:  # the camera (origin) is above the floor: height = n.p + d > 0 there
         n, d = -n, -d
-    return n, d
+    return n, d, float(np.median(np.abs(inl @ n + d)))
 
 
 def _jump_cut(depth: np.ndarray) -> np.ndarray:
-    """Pixels next to a depth jump (neighbour more than 3 % nearer or farther)."""
+    """The far pixel of every 4-neighbour pair across a depth jump (more than 3 %): pieces
+    at different depths come apart, while a thin near structure (a lamp's stem, a chair
+    leg in front of the wall) keeps all of its pixels."""
     cut = np.zeros(depth.shape, bool)
     for axis in (0, 1):
         a = np.moveaxis(depth, axis, 0)
         jump = np.abs(a[1:] - a[:-1]) > 0.03 * np.minimum(a[1:], a[:-1])
         c = np.moveaxis(cut, axis, 0)
-        c[1:] |= jump
-        c[:-1] |= jump
+        c[1:] |= jump & (a[1:] > a[:-1])
+        c[:-1] |= jump & (a[:-1] >= a[1:])
     return cut
 
 
@@ -176,10 +179,12 @@ def depth_foreground(depth: np.ndarray, K=None, seed: int = 0) -> np.ndarray | N
     floor = _fit_floor(P, valid, np.random.default_rng(seed))
     if floor is None:
         return None
-    n, d = floor
+    n, d, residual = floor
     height = P @ n + d
-    floor_tol = 0.006  # of the depth: what lies this close to the floor plane is floor
-    above = valid & (height > floor_tol * depth)
+    # what lies this close to the floor plane is floor: 0.15 % of the depth (exact depth
+    # keeps coasters and pads a few mm thick), more where the fit shows noisy depth
+    floor_tol = np.maximum(0.0015 * depth, 4 * residual)
+    above = valid & (height > floor_tol)
     cut = _jump_cut(depth)
     k, cc = cv2.connectedComponents((above & ~cut).astype(np.uint8), connectivity=4)
     if k <= 1:
@@ -201,7 +206,7 @@ def depth_foreground(depth: np.ndarray, K=None, seed: int = 0) -> np.ndarray | N
     # behind it that stands on the floor itself is another object behind it.
     live = [c for c in range(1, k) if weight[c] > 0]
     zlo = {c: np.percentile(depth[cc == c], (2, 98)) for c in live}
-    low = valid & (height <= 3 * floor_tol * depth)
+    low = valid & (height <= 3 * floor_tol)
     grounded = set(np.flatnonzero(np.bincount(cc[low], minlength=k) >= 3).tolist())
     box = np.ones((7, 7), np.uint8)
 
