@@ -5,6 +5,8 @@ from typing import Any
 
 import click
 
+from physlabel.cli.common import device_option, quiet_option
+
 from physlabel.errors import UserError
 from physlabel.training.config import LIMITS
 
@@ -80,7 +82,7 @@ def _crop(ctx: click.Context, param: click.Parameter, value: int | None) -> int 
 @click.option("--cache-features", is_flag=True, help="Run the frozen backbone once per image and reuse its features (disk estimate printed first).")
 @click.option("--cache-dir", type=click.Path(file_okay=False), help="Feature cache folder [RUN/feature_cache].")
 @click.option("--num-workers", type=_int("num_workers"), help="DataLoader workers [2].")
-@click.option("--device", help="auto, cpu, cuda or cuda:N [auto].")
+@device_option(default=None, help="auto, cpu, cuda or cuda:N [auto].")
 @click.option("--amp", type=_C(["auto", "bf16", "off"]), help="bf16 autocast: auto = on GPU only [auto].")
 @click.option("--train-split", help="Split trained on [train].")
 @click.option("--val-split", help="Split validated on each epoch [validation].")
@@ -91,9 +93,9 @@ def _crop(ctx: click.Context, param: click.Parameter, value: int | None) -> int 
               "train/validation rows hold its test items (shards made with a hold-out carry their list anyway).")
 @click.option("--allow-test-objects", is_flag=True, default=None,
               help="Train even when the train/validation shards hold ABO-500 test objects (the report's benchmark).")
-@click.option("--no-progress", is_flag=True, help="No progress bars.")
+@quiet_option
 def train(shards: str | None, out: str | None, backbone: str, weights: str | None, resume: bool,
-          print_params: bool, no_progress: bool, cache_features: bool, **opts: Any) -> None:
+          print_params: bool, quiet: bool, cache_features: bool, **opts: Any) -> None:
     """Train PhysVGGT on the shards of SHARDS (WS, WS/shards or WS/shards/data).
 
     Defaults are the PhysVGGT report's: frozen VGGT backbone, DPT(128) -> UNet(64) -> 2-layer
@@ -124,7 +126,7 @@ def train(shards: str | None, out: str | None, backbone: str, weights: str | Non
     tchanges = {k: v for k, v in opts.items() if k not in model_keys and v is not None}
     if "fg_mask" in tchanges:
         tchanges["foreground_mask"] = tchanges.pop("fg_mask")
-    tcfg = TrainConfig().replace(**tchanges, cache_features=cache_features, progress=not no_progress)
+    tcfg = TrainConfig().replace(**tchanges, cache_features=cache_features, progress=not quiet)
 
     from physlabel.training.loop import train as run_training
     run_training(shards, out, model_config=mcfg, train_config=tcfg, weights=weights, resume=resume, report=click.echo)

@@ -19,7 +19,7 @@ def test_two_process_ddp_trains_and_checkpoints(tmp_path):
     torchrun = Path(sys.executable).with_name("torchrun")
     cmd = [str(torchrun), "--nproc-per-node", "2", "--master-addr", "127.0.0.1", "--master-port", str(_free_port()),
            "-m", "physlabel.cli.main", "train", str(data), "--out", str(tmp_path / "run"), "--backbone", "tiny",
-           "--crop", "28", "--epochs", "2", "--batch-size", "2", "--no-progress", "--num-workers", "0"]
+           "--crop", "28", "--epochs", "2", "--batch-size", "2", "-q", "--num-workers", "0"]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]

@@ -125,7 +125,7 @@ def test_tiny_trains_below_constant_baseline(tmp_path):
 def test_killed_run_resumes_from_checkpoint(small_shards, tmp_path):
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "physlabel.cli.main", "train", str(small_shards), "--out", str(run),
-           "--backbone", "tiny", "--crop", "28", "--lr", "1e-3", "--num-workers", "0", "--no-progress"]
+           "--backbone", "tiny", "--crop", "28", "--lr", "1e-3", "--num-workers", "0", "-q"]
     proc = subprocess.Popen([*cmd, "--epochs", "50"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         # Wait for the event (the first checkpoint), however long a loaded machine takes; the
