@@ -285,3 +285,20 @@ def test_sam2_regions_come_from_the_segment_stages_backend(monkeypatch, table):
     assert set(np.unique(parts[pred.mask])) == {1, 2} and (parts[:, :35][pred.mask[:, :35]] == 1).all()
     sam2_table = build_table(pred, parts, load_table(), WIDE, segmenter=cfg.effective_backend)[0]
     assert sam2_table["segmenter"] == "sam2" and [r["area_share"] for r in sam2_table["regions"]] == [0.6, 0.4]
+
+
+def test_grounding_mentions_never_overlap_and_marks_keep_the_text(table):
+    """Units with digits ("cm^3", "10^9"), scales on either side ("92 Shore D 2.4") and clause
+    ends between them: every number is read once, and marking only inserts marks."""
+    import random
+
+    tokens = ["0.35", "kg", "g", "Shore", "D", "A", "92", "–", "to", "and", "between", "region", "2", "(1)", "%", ".",
+              "μ", "friction", "density", "2.4", "g/cm³", "GPa", "×", "10^9", "e9", "N", "\n", "2,400", "(D)", "m/s²",
+              "9.81", "cm", "ml", "hardness", "mass", "3", "D90", "Shore D", "cm3", "^3", "e-3", "e999"]
+    rng = random.Random(0)
+    for _ in range(1500):
+        text = "".join(rng.choice(tokens) + rng.choice(["", " "]) for _ in range(rng.randint(1, 20)))
+        g = check(text, table)
+        spans = sorted((m.start, m.end) for m in g.mentions)
+        assert all(s < e for s, e in spans) and all(a[1] <= b[0] for a, b in zip(spans, spans[1:])), text
+        assert re.sub(r"\[ungrounded: ([^\]]*)\]", r"\1", mark(text, g)) == text

@@ -36,8 +36,8 @@ _EXP = (r"(?:[eE][+\-]?\d+(?![\w])|\s*(?:×|x|\*|·)\s*10\s*(?:\^|\*\*)\s*\(?[+\
 NUMBER = re.compile(rf"(?:(?<![\w.,])|(?<=\b[AD]))({_NUM})({_EXP})?(?![\w.]*\d)")
 RANGE_GAP = re.compile(r"\s*(?P<word>–|—|‑|-|to|and)\s*(?:(?P<scale>[AD])\s?)?")
 
-_CUBE = r"\s*(?:\^\s*3|³|3(?!\d))"
-_INV_CUBE = r"\s*(?:\^\s*-\s*3|⁻³|-3)"
+_CUBE = r"(?:\s*\^\s*3|³|3(?![\d.]))"  # "cm³", "cm^3", "cm3"; not "cm 3"
+_INV_CUBE = r"(?:\s*\^\s*-\s*3|⁻³|-3(?![\d.]))"
 # (pattern, quantity, factor to SI); order matters: g/cm³ before g, cm³ before cm
 UNITS: list[tuple[re.Pattern, str, float]] = [(re.compile(p), q, f) for p, q, f in [
     (rf"g\s*/\s*(?:cm{_CUBE}|cc\b|m[lL]\b)", "density", 1000.0),
@@ -50,7 +50,7 @@ UNITS: list[tuple[re.Pattern, str, float]] = [(re.compile(p), q, f) for p, q, f 
     (r"(?i:MPa|megapascals?)(?![A-Za-z])", "youngs_modulus", 1e6),
     (r"(?i:kPa|kilopascals?)(?![A-Za-z])", "youngs_modulus", 1e3),
     (r"(?:Pa|(?i:pascals?))(?![A-Za-z])", "youngs_modulus", 1.0),
-    (r"m\s*/\s*s\s*(?:\^\s*2|²|2)", "acceleration", 1.0),
+    (r"m\s*/\s*s(?:\s*\^\s*2|²|2(?![\d.]))", "acceleration", 1.0),
     (r"(?:kN|(?i:kilonewtons?))(?![A-Za-z])", "grip_force", 1e3),
     (r"(?:mN|(?i:millinewtons?))(?![A-Za-z])", "grip_force", 1e-3),
     (r"(?:N|(?i:newtons?))(?![A-Za-z·/])", "grip_force", 1.0),
@@ -81,7 +81,7 @@ COUNT_AFTER = re.compile(r"\s*-?\s*(?:st|nd|rd|th|regions?|parts?|pieces?|legs?|
                          re.IGNORECASE)
 CLAUSE_END = re.compile(r"[.;!?](?=\s|$)|\n")  # not ":" ("Shore hardness: 92")
 SCALE_BEFORE = re.compile(r"(?:^|[\s(\[,;:/])(?:(?i:shore)[\s\-]*)?([AD])[\s\-]?$")
-SCALE_AFTER = re.compile(r"\s*\(?(?:(?i:on\s+the\s+)?(?i:shore)[\s\-]*([AD])\b|([AD])\s*(?i:scale)\b|\(([AD])\))")
+SCALE_AFTER = re.compile(r"[ \t]*\(?(?:(?i:on\s+the\s+)?(?i:shore)[\s\-]*([AD])\b|([AD])\s*(?i:scale)\b|\(([AD])\))")
 
 
 @dataclass
@@ -127,7 +127,7 @@ def _number(match: re.Match) -> float:
     if exp:
         power = re.search(r"[eE]([+\-]?\d+)", exp) or re.search(r"10\s*(?:\^|\*\*)?\s*\(?([+\-]?\d+)",
                                                                   exp.translate(_SUP))
-        value *= 10.0 ** int(power.group(1))
+        value *= 10.0 ** max(-300, min(300, int(power.group(1))))  # "2.4e910" is no number of ours either
     return value
 
 
@@ -179,19 +179,23 @@ def extract(text: str, n_regions: int = 99) -> list[Mention]:
     mentions: list[Mention] = []
     prev_end, prev_quantity, prev_clause = 0, None, None
     i = 0
+    consumed = 0  # end of the last mention: digits inside its unit ("cm^3") are no numbers
     while i < len(numbers):
         first = numbers[i]
         i += 1
+        if first.start() < consumed:
+            continue
         clause = next(c for c in clauses if c[0] <= first.start() < c[1] or c[1] == len(text))
         if clause != prev_clause:
             prev_end, prev_quantity, prev_clause = clause[0], None, clause
         start, end = first.start(), first.end()
         unit = _unit_at(text, end)
         values, scales = [_number(first)], [None]
-        before = SCALE_BEFORE.search(text[max(clause[0], start - 12):start])
+        window = max(clause[0], consumed, start - 12)  # never into the mention before
+        before = SCALE_BEFORE.search(text[window:start])
         if before and not unit:
             scales = [before.group(1)]
-            start -= len(text[max(clause[0], start - 12):start]) - before.start(1)
+            start = window + before.start(1)
         second = numbers[i] if i < len(numbers) else None
         if second is not None:  # a range: "0.41–0.48", "D 90–95", "A 95–D 10", "between 2 and 3 N"
             gap = RANGE_GAP.fullmatch(text, unit[2] if unit else end, second.start())
@@ -225,7 +229,7 @@ def extract(text: str, n_regions: int = 99) -> list[Mention]:
             quantity = _keyword(text[prev_end:first.start()]) or \
                 (None if NUMBER.search(ahead) else _keyword(ahead, last=False)) or prev_quantity or \
                 _keyword(text[clause[0]:first.start()]) or ("count" if integer else "unknown")
-        prev_end = end
+        prev_end = consumed = end
         if quantity in ("percent", "count"):
             continue
         prev_quantity = quantity if quantity != "unknown" else prev_quantity
