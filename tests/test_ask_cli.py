@@ -124,3 +124,16 @@ def test_ask_stops_with_one_line_when_the_server_is_down_or_sam2_has_no_model(ru
     assert down.exit_code == 2 and "refuses connections" in down.stderr and "Traceback" not in down.output
     sam2 = _invoke("describe", image, "--checkpoint", run, "--out", tmp_path / "out", "--segment-backend", "sam2")
     assert sam2.exit_code == 2 and "sam2" in sam2.stderr and len(sam2.stderr.strip().splitlines()) <= 2
+
+
+def test_a_failed_model_call_fails_that_image_only(run, tmp_path):
+    a = _image(tmp_path / "mug.png", [(180, 60, 50), (40, 40, 40)])
+    b = _image(tmp_path / "box.png", [(60, 160, 60), (200, 200, 40)], seed=1)
+    broken_first = lambda i: "500" if i == 0 else None  # the first image's call fails for good
+    with FakeVLMServer(answer_fn=lambda body: "a box: two plastic parts", faults=broken_first) as server:
+        result = _invoke("describe", a, b, "--checkpoint", run, "--out", tmp_path / "out", "--preprocess", "pad", "-q",
+                         "--backend", "http", "--url", server.url, "--model", "m", "--max-retries", "0")
+    assert result.exit_code == 1
+    assert re.search(r"mug\.png: error \(http_5xx\): server error \(HTTP 500: injected: engine dead\)", result.stderr)
+    assert not (tmp_path / "out" / "mug" / "caption.txt").exists()
+    assert (tmp_path / "out" / "box" / "caption.txt").read_text().strip() == "a box: two plastic parts"
