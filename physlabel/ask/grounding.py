@@ -30,7 +30,7 @@ REL = 0.05  # relative tolerance of a quoted number
 NOT_IN_TABLE = "ungrounded"  # the mark: "[ungrounded: 1.2 kg]"
 
 _NUM = r"(?:\d{1,3}(?:,\d{3})+(?![\d,])|\d+)(?:\.\d+)?|\.\d+"
-_SUP = str.maketrans("⁰¹²³⁴⁵⁶⁷⁸⁹⁻⁺−", "0123456789--" + "-")
+_SUP = str.maketrans("⁰¹²³⁴⁵⁶⁷⁸⁹⁻⁺−", "0123456789-+-")  # superscript exponents, the minus sign
 _EXP = (r"(?:[eE][+\-]?\d+(?![\w])|\s*(?:×|x|\*|·)\s*10\s*(?:\^|\*\*)\s*\(?[+\-−]?\d+\)?"
         r"|\s*(?:×|x|\*|·)\s*10[⁻⁺−]?[⁰¹²³⁴⁵⁶⁷⁸⁹]+)")
 NUMBER = re.compile(rf"(?:(?<![\w.,])|(?<=\b[AD]))({_NUM})({_EXP})?(?![\w.]*\d)")
