@@ -36,11 +36,12 @@ def score_segmentation(ws: Workspace) -> dict[str, Any] | None:
     """Mean best-match IoU of ground-truth parts; over- and under-segmentation counts."""
     ious, over, under, views, gt_parts, pred_parts = [], 0, 0, 0, 0, 0
     fg_ious, failed = [], 0
+    failed_objects = ws.failures("segment")
     for object_id, _, view, gt in _gt_views(ws):
         try:
             fg, pred = view_part_map(ws, object_id, view, "raw")
         except ItemError:
-            if ws.has_record("segment", object_id):
+            if ws.has_record("segment", object_id) or object_id in failed_objects:
                 failed += 1  # a view segment failed (no foreground): foreground IoU 0
                 fg_ious.append(0.0)
             continue
