@@ -5,7 +5,7 @@ import click
 
 from physlabel.ingest import LAYOUTS, ingest as ingest_source
 
-from physlabel.cli.common import force_option, print_report, quiet_option, workers_option
+from physlabel.cli.common import finish, force_option, quiet_option, workers_option
 
 
 @click.command("ingest")
@@ -31,5 +31,5 @@ def ingest(src, ws, layout, views, materials, listings, holdout, force, workers,
     bad views and objects are recorded with their reason and the rest goes on.
     Rerunning skips objects already ingested.
     """
-    print_report(ingest_source(src, ws, layout=layout, views=views, force=force, workers=workers,
+    finish(ingest_source(src, ws, layout=layout, views=views, force=force, workers=workers,
                                materials=materials, listings=listings, holdout=holdout, progress=not quiet))

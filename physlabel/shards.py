@@ -261,6 +261,15 @@ def open_shard(path: str | Path) -> Shard:
     return shard
 
 
+def checked_shards(files: Iterable[str | Path]) -> list[Path]:
+    """The files, each opened once so that one with a damaged footer stops the command
+    (ShardError naming it) before any work starts."""
+    files = [Path(p) for p in files]
+    for path in files:
+        open_shard(path)
+    return files
+
+
 def iter_rows(paths: Iterable[str | Path], columns: list[str] | None = None,
               batch_size: int = 32) -> Iterator[dict[str, Any]]:
     """Stream rows from shard files (bounded memory: one batch at a time)."""
