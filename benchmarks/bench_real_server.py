@@ -66,15 +66,93 @@ def start_server(env: Path, model: Path, port: int, log: Path) -> subprocess.Pop
            "--port", str(port), "--max-model-len", "8192", "--max-num-seqs", "16", "--dtype", "float32"]
     environ = {**os.environ, "VLLM_TARGET_DEVICE": "cpu", "VLLM_CPU_KVCACHE_SPACE": "1", "HF_HUB_OFFLINE": "1"}
     proc = subprocess.Popen(cmd, stdout=open(log, "w"), stderr=subprocess.STDOUT, env=environ)
-    url = f"http://127.0.0.1:{port}/v1/models"
+    _wait_ready(proc, f"http://127.0.0.1:{port}/v1/models", log)
+    return proc
+
+
+GGUF_WRITER = r"""
+# Runs inside the llama environment (it has the gguf package): a tiny random llama-architecture
+# model in GGUF, with the byte-level BPE of the tiny Qwen (tokenizer.json) as a gpt2 tokenizer.
+import json, sys
+import numpy as np
+import gguf
+
+tok_dir, out = sys.argv[1], sys.argv[2]
+tj = json.load(open(f"{tok_dir}/tokenizer.json"))
+vocab = {**tj["model"]["vocab"], **{t["content"]: t["id"] for t in tj["added_tokens"]}}
+tokens = [t for t, _ in sorted(vocab.items(), key=lambda kv: kv[1])]
+merges = [m if isinstance(m, str) else " ".join(m) for m in tj["model"]["merges"]]
+special = {t["content"] for t in tj["added_tokens"]}
+n_vocab, n_embd, n_ff, n_layer, n_head = len(tokens), 128, 256, 2, 2
+w = gguf.GGUFWriter(out, "llama")
+w.add_context_length(4096); w.add_embedding_length(n_embd); w.add_block_count(n_layer)
+w.add_feed_forward_length(n_ff); w.add_head_count(n_head); w.add_head_count_kv(n_head)
+w.add_rope_dimension_count(n_embd // n_head); w.add_layer_norm_rms_eps(1e-6); w.add_file_type(0)
+w.add_tokenizer_model("gpt2"); w.add_tokenizer_pre("gpt-2"); w.add_token_list(tokens)
+w.add_token_types([gguf.TokenType.CONTROL if t in special else gguf.TokenType.NORMAL for t in tokens])
+w.add_token_merges(merges)
+w.add_bos_token_id(vocab["<|endoftext|>"]); w.add_eos_token_id(vocab["<|im_end|>"])
+rng = np.random.default_rng(0)
+r = lambda *shape: (rng.standard_normal(shape) * 0.02).astype(np.float32)
+w.add_tensor("token_embd.weight", r(n_vocab, n_embd)); w.add_tensor("output_norm.weight", np.ones(n_embd, np.float32))
+w.add_tensor("output.weight", r(n_vocab, n_embd))
+for i in range(n_layer):
+    for name, shape in (("attn_q", (n_embd, n_embd)), ("attn_k", (n_embd, n_embd)), ("attn_v", (n_embd, n_embd)),
+                        ("attn_output", (n_embd, n_embd)), ("ffn_gate", (n_ff, n_embd)), ("ffn_up", (n_ff, n_embd)),
+                        ("ffn_down", (n_embd, n_ff))):
+        w.add_tensor(f"blk.{i}.{name}.weight", r(*shape))
+    w.add_tensor(f"blk.{i}.attn_norm.weight", np.ones(n_embd, np.float32))
+    w.add_tensor(f"blk.{i}.ffn_norm.weight", np.ones(n_embd, np.float32))
+w.write_header_to_file(); w.write_kv_data_to_file(); w.write_tensors_to_file(); w.close()
+"""
+
+
+def llama_check(env: Path, tmp: Path, port: int, calls: int) -> dict:
+    """The GBNF path on a real llama.cpp engine (llama-cpp-python's server): text-only, since a
+    multimodal projector for a random GGUF is out of reach here; the grammar is what is checked."""
+    from physlabel.vlm.base import VLMRequest
+    from physlabel.vlm.http import HttpBackend
+    from physlabel.vlm.schema import part_schema, validate_part_answer
+    from physlabel.vlm.tiny import VOCAB, build_tiny_qwen
+
+    build_tiny_qwen(tmp / "tok")
+    (tmp / "gguf_writer.py").write_text(GGUF_WRITER)
+    subprocess.run([str(env / "bin" / "python"), str(tmp / "gguf_writer.py"), str(tmp / "tok"), str(tmp / "tiny.gguf")],
+                   check=True)
+    log = tmp / "llama.log"
+    proc = subprocess.Popen([str(env / "bin" / "python"), "-m", "llama_cpp.server", "--model", str(tmp / "tiny.gguf"),
+                             "--host", "127.0.0.1", "--port", str(port), "--chat_format", "chatml",
+                             "--model_alias", MODEL_NAME, "--n_ctx", "4096"],
+                            stdout=open(log, "w"), stderr=subprocess.STDOUT)
+    try:
+        _wait_ready(proc, f"http://127.0.0.1:{port}/v1/models", log)
+        backend = HttpBackend(url=f"http://127.0.0.1:{port}", model=MODEL_NAME, dialect="llama-cpp-python",
+                              read_timeout=600.0)
+        backend.check_server()
+        finishes, valid, start = collections.Counter(), 0, time.perf_counter()
+        for k in range(calls):
+            request = VLMRequest(images=[], prompt=f"Part {k}: name its material as JSON.", schema=part_schema(VOCAB),
+                                 task="query")
+            done = backend.complete(request)
+            finishes[done.finish_reason] += 1
+            valid += validate_part_answer(done.text, VOCAB, 0.0).answer is not None
+        seconds = time.perf_counter() - start
+    finally:
+        proc.terminate()
+        proc.wait()
+    return {"run": "llama-cpp-python --dialect llama-cpp-python (GBNF, text only)", "answers": calls,
+            "valid_rate": valid / calls, "finish_reasons": dict(finishes), "calls_per_s": calls / seconds}
+
+
+def _wait_ready(proc: subprocess.Popen, url: str, log: Path) -> None:
     while proc.poll() is None:  # the process itself says when it gave up; no deadline of ours
         try:
             with urllib.request.urlopen(url, timeout=5) as resp:
                 if resp.status == 200:
-                    return proc
+                    return
         except OSError:
             time.sleep(2)
-    raise SystemExit(f"vLLM exited with {proc.returncode}; its log:\n" + "".join(log.read_text().splitlines(True)[-30:]))
+    raise SystemExit(f"the server exited with {proc.returncode}; its log:\n" + "".join(log.read_text().splitlines(True)[-30:]))
 
 
 def workspace(tmp: Path, objects: int, views: int, size: int):
@@ -111,6 +189,10 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--concurrency", type=int, default=4)
     ap.add_argument("--keep", action="store_true", help="leave the server running (for the pytest check)")
+    ap.add_argument("--llama-env", type=Path, default=None,
+                    help="also check llama-cpp-python's server from this environment (pip install "
+                         "'llama-cpp-python[server]' gguf builds it from source); skips vLLM unless --env/--url")
+    ap.add_argument("--llama-calls", type=int, default=20)
     ap.add_argument("--json-out", type=Path, default=None)
     args = ap.parse_args()
 
@@ -120,8 +202,14 @@ def main() -> None:
     from physlabel.vlm.tiny import build_tiny_qwen
     from physlabel.workspace import Workspace
 
-    if args.url is None and args.env is None:
-        ap.error("give --env (to start a server) or --url (to use a running one)")
+    if args.url is None and args.env is None and args.llama_env is None:
+        ap.error("give --env (to start a vLLM server), --url (to use a running one) or --llama-env")
+    if args.llama_env is not None:
+        row = llama_check(args.llama_env, Path(tempfile.mkdtemp(prefix="physlabel-llama-")), args.port + 1,
+                          args.llama_calls)
+        print(json.dumps(row))
+        if args.url is None and args.env is None:
+            return
     if args.setup:
         setup_env(args.env)
     tmp = Path(tempfile.mkdtemp(prefix="physlabel-real-server-"))
