@@ -16,7 +16,7 @@ from physlabel.cli.common import quiet_option
 @click.option("--crop", type=click.IntRange(14), default=112, show_default=True, help="Training resolution (multiple of 14).")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Training learning rate [the demo's default].")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=click.IntRange(0), default=0, show_default=True)
 @quiet_option
 def demo(out, objects, views, size, noise, epochs, crop, lr, seed, quiet):
     """Run the whole system on synthetic data and write OUT/report.html.

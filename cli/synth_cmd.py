@@ -11,7 +11,7 @@ from physlabel.cli.common import quiet_option
 @click.option("--objects", default=24, show_default=True, type=click.IntRange(1), help="Number of objects to write.")
 @click.option("--views", default=8, show_default=True, type=click.IntRange(1, 999), help="Calibrated views per object.")
 @click.option("--size", default=256, show_default=True, type=click.IntRange(32), help="Image width and height in pixels.")
-@click.option("--seed", default=0, show_default=True, type=int,
+@click.option("--seed", default=0, show_default=True, type=click.IntRange(0),
               help="Random seed; the same seed and options give byte-identical files.")
 @click.option("--background", default="plain", show_default=True, metavar="plain|gradient|clutter|photo",
               help="Backdrop: near-uniform light, a light gradient, a gradient with soft pale shapes, or "

@@ -32,7 +32,7 @@ def vlm_options(f):
         device_option(default=None, help="local: torch device (default cuda when present)."),
         click.option("--noise", type=click.FloatRange(0, 1), default=0.0, show_default=True,
                      help="mock: probability of a plausible wrong material."),
-        click.option("--seed", type=int, default=0, show_default=True, help="mock: seed."),
+        click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="mock: seed."),
     ]
     for option in reversed(options):
         f = option(f)
