@@ -45,9 +45,9 @@ def resolve_source(ws: Workspace, object_id: str, source: str) -> str:
         return source
     if ws.has_record("refine", object_id):
         return "refined"
-    failed = ws.failures("refine").get(object_id)
+    failed = ws.failure_record("refine", object_id)
     if failed:
-        raise ItemError(f"refine failed ({failed}); rerun `physlabel refine`, or rasterize with --labels raw")
+        raise ItemError(f"refine failed ({failed['reason']}); rerun `physlabel refine`, or rasterize with --labels raw")
     if ws.has_record("query", object_id):
         return "raw"
     raise ItemError("no labels yet: run `physlabel query` (and `refine`) first")

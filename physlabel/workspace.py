@@ -176,13 +176,15 @@ class Workspace:
         folder = self.root / "failures" / stage
         out = {}
         for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
-            try:
-                rec = read_json(path)
-                out[rec.get("object_id", path.stem)] = {"reason": rec["reason"], "kind": rec.get("kind", "item"),
-                                                        "time": rec.get("time")}
-            except (OSError, ValueError, KeyError):
-                out[path.stem] = {"reason": "unreadable failure record", "kind": "item", "time": None}
+            object_id, rec = _read_failure(path)
+            out[object_id] = rec
         return out
+
+    def failure_record(self, stage: str, object_id: str) -> dict[str, Any] | None:
+        """One object's failure of `stage` ({reason, kind, time}), or None: one file read,
+        where a per-object check must not list the whole folder."""
+        path = self.failure_path(stage, object_id)
+        return _read_failure(path)[1] if path.is_file() else None
 
     # --- reports -------------------------------------------------------------------------
     def write_report(self, stage: str, report: dict[str, Any]) -> None:
@@ -212,3 +214,11 @@ class Workspace:
             if record is not None:
                 yield object_id, record
 
+
+def _read_failure(path: Path) -> tuple[str, dict[str, Any]]:
+    try:
+        rec = read_json(path)
+        return rec.get("object_id", path.stem), {"reason": rec["reason"], "kind": rec.get("kind", "item"),
+                                                 "time": rec.get("time")}
+    except (OSError, ValueError, KeyError):
+        return path.stem, {"reason": "unreadable failure record", "kind": "item", "time": None}
