@@ -3,6 +3,9 @@ from __future__ import annotations
 
 import gzip
 import json
+import signal
+import subprocess
+import time
 from pathlib import Path
 
 import cv2
@@ -146,3 +149,17 @@ def label_records(ws, object_id: str, materials: dict[int, str | None], *, shore
                             "confidence": 0.9 if material else 0.2,
                             "status": "accepted" if material else "low_confidence"})
     ws.write_record("query", object_id, {"upstream": ws.record_fingerprint("segment", object_id), "answers": answers})
+
+
+def kill_when(cmd: list[str], files: Path, pattern: str, count: int) -> bool:
+    """Run `cmd` and SIGKILL it once `count` files match `pattern` under `files`; True when it
+    was killed (False: it finished first). No wall-clock deadline: a loaded machine only
+    takes longer."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    while proc.poll() is None:
+        if files.is_dir() and len(list(files.glob(pattern))) >= count:
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.002)
+    proc.wait()
+    return proc.returncode == -signal.SIGKILL

@@ -9,10 +9,8 @@ import errno
 import gzip
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Callable
 
@@ -609,16 +607,9 @@ def test_ingest_killed_mid_run_resumes_to_the_same_workspace(tmp_path):
 
     synthesize(tmp_path / "src", objects=16, views=3, size=96, seed=4, progress=False)
     ingest(tmp_path / "src", tmp_path / "reference", progress=False)
-    proc = subprocess.Popen([EXE, "ingest", str(tmp_path / "src"), str(tmp_path / "ws"), "-q"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     objects = tmp_path / "ws" / "objects"
-    while proc.poll() is None:
-        if objects.is_dir() and len(list(objects.glob("*/object.json"))) >= 3:
-            proc.send_signal(signal.SIGKILL)
-            break
-        time.sleep(0.002)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL, "ingest finished before it could be killed"
+    assert f.kill_when([EXE, "ingest", str(tmp_path / "src"), str(tmp_path / "ws"), "-q"], objects,
+                       "*/object.json", 3), "ingest finished before it could be killed"
     before = {p: p.read_bytes() for p in objects.glob("*/object.json")}
     assert 3 <= len(before) < 16
     again = ingest(tmp_path / "src", tmp_path / "ws", progress=False)

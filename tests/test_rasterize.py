@@ -1,10 +1,7 @@
 import json
 import math
 import shutil
-import signal
-import subprocess
 import sys
-import time
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -114,15 +111,8 @@ def test_killed_rasterize_resumes_to_identical_shards(tmp_path):
     rasterize(Workspace.open(reference), RasterizeConfig(labels="gt", shard_size=1), progress=False)
     cmd = [sys.executable, "-m", "physlabel.cli.main", "rasterize", str(ws.root), "--labels", "gt",
            "--shard-size", "1", "-q"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     data = ws.root / "shards" / "data"
-    while proc.poll() is None:  # no wall-clock deadline: a loaded machine only takes longer
-        if data.is_dir() and len(list(data.glob("*.parquet"))) >= 3:
-            proc.send_signal(signal.SIGKILL)
-            break
-        time.sleep(0.002)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL, "rasterize finished before it could be killed"
+    assert f.kill_when(cmd, data, "*.parquet", 3), "rasterize finished before it could be killed"
     partial = len(list(data.glob("*.parquet")))
     assert 3 <= partial < 30
     # every file a killed run left under a final name is a complete Parquet file

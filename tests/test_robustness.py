@@ -4,10 +4,8 @@ import json
 import os
 import random
 import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -113,14 +111,7 @@ def test_run_killed_at_random_points_resumes_to_the_same_shards(tmp_path):
                         key=lambda p: ("segment", "query", "refine").index(p[0]))
         kills = 0
         for stage, n in points:
-            proc = subprocess.Popen(cmd(tmp_path / "ws"), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            while proc.poll() is None:  # no wall-clock deadline: a loaded machine only takes longer
-                if len(list((tmp_path / "ws" / "objects").glob(f"*/{stage}.json"))) >= n:
-                    proc.send_signal(signal.SIGKILL)
-                    kills += 1
-                    break
-                time.sleep(0.005)
-            proc.wait()
+            kills += f.kill_when(cmd(tmp_path / "ws"), tmp_path / "ws" / "objects", f"*/{stage}.json", n)
         assert kills >= 3, "the run finished before it could be killed"
         subprocess.run(cmd(tmp_path / "ws"), check=True, capture_output=True)
         bodies = (tmp_path / "requests.log").read_text().splitlines()

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from physlabel.material_table import MaterialTable
-from physlabel.predict import G, MAP_NAMES, MIN_REGION_SHARE, Prediction, check_ranges, summarize
+from physlabel.predict import G, MAP_NAMES, Prediction, check_ranges, summarize
 
 PROPERTIES = MAP_NAMES + ("grip_force",)
 SPREAD = (10, 90)  # percentiles of a region's pixels given as its spread
