@@ -233,3 +233,48 @@ def test_score_heads_with_the_vote_and_flags_the_oracle_composite(synth_src, tmp
     run_stage(ws, RefineStage(backend="mock", composite=False), force=True, progress=False)
     acc = score_materials(ws)
     assert acc["vote"]["accuracy"] == acc["refined"]["accuracy"] and "composite" not in acc["refined"]
+
+
+def _cut_by_height(view, part, z_cut, piece):
+    """Relabel the pixels of `part` whose world height lies above z_cut as `piece`."""
+    import numpy as np
+
+    ys, xs = np.nonzero((view.parts == part) & (view.depth > 0))
+    cam = (np.linalg.inv(view.K) @ np.stack([xs, ys, np.ones_like(xs)]).astype(float)) * view.depth[ys, xs]
+    z = (view.c2w[:3, :3] @ cam + view.c2w[:3, 3:4])[2]
+    view.parts[ys[z > z_cut], xs[z > z_cut]] = piece
+
+
+def test_a_part_split_the_same_way_in_every_view_is_one_track(synth_src):
+    """Two surfaces of one part (cut at one world height in all but the first view, which
+    sees the part whole) end in one track: same colour, touching, bridged by the first view.
+    (obj_00004's largest part: wood whose grain leaves its colour even; a marbled or grained
+    part whose halves differ in colour stays two tracks, MAX_CHROMA / MAX_AB.)"""
+    import numpy as np
+
+    from physlabel.refine.correspondence import build_tracks, join_surfaces
+
+    views = _synth_views(synth_src, "obj_00004")
+    first = views[0]
+    part = _largest_part(first)
+    ys, xs = np.nonzero((first.parts == part) & (first.depth > 0))
+    cam = (np.linalg.inv(first.K) @ np.stack([xs, ys, np.ones_like(xs)]).astype(float)) * first.depth[ys, xs]
+    z_cut = float(np.median((first.c2w[:3, :3] @ cam + first.c2w[:3, 3:4])[2]))
+    piece = int(max(v.parts.max() for v in views)) + 1
+    for v in views[1:]:
+        _cut_by_height(v, part, z_cut, piece)
+    cut = [v for v in views[1:] if (v.parts == part).sum() > 50 and (v.parts == piece).sum() > 50]
+    assert len(cut) >= 2
+    tracks = build_tracks(views).track_of()
+    assert len({tracks[(v.name, p)] for v in cut for p in (part, piece)}) == 1
+    # a different part (another ground-truth id) stays out of it
+    others = {tracks[(v.name, q)] for v in views for q in v.part_ids() if q not in (part, piece)}
+    assert tracks[(cut[0].name, part)] not in others
+    # without the surface pass the two surfaces are two tracks
+    import physlabel.refine.correspondence as corr
+    try:
+        corr.join_surfaces = lambda tracks, *a: tracks
+        split = build_tracks(views).track_of()
+    finally:
+        corr.join_surfaces = join_surfaces
+    assert split[(cut[0].name, part)] != split[(cut[0].name, piece)]

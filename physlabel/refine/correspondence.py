@@ -5,6 +5,11 @@ their depth, reprojected into every other view, kept where that view's depth agr
 occlusion test), and counted per part they land on. Otherwise appearance: mean colour,
 relative size and position inside the object's box. Either way pairs are merged greedily,
 strongest evidence first, never putting two parts of one view into the same track.
+
+With geometry two more passes follow: `join_pieces` (a part split into pieces in one view:
+each piece lies on the part's members in the other views) and `join_surfaces` (a part the
+segmenter splits the same way in every view, box faces or a shell's inner and outer wall:
+tracks of one colour that touch in 3-D and that some views' regions cover together).
 """
 from __future__ import annotations
 
@@ -18,6 +23,17 @@ DEPTH_TOLERANCE = 0.03  # relative: reprojected depth within 3 % of the other vi
 MIN_OVERLAP = 0.25  # geometric edges weaker than this (in the stronger direction) are no evidence
 MAX_APPEARANCE_COST = 0.35
 JOIN_SHARE = 0.6  # a track that lies this much on another is a piece of its part (join_pieces)
+# join_surfaces: tracks of one colour (chromaticity L1 and Lab a/b distance of the members'
+# medians), in 3-D contact (share of either track's samples within CONTACT_RADIUS of the
+# object's radius of the other's) and bridged (share of member x other view cases where at
+# least BRIDGE_HIT of the member lands on the other track).
+MAX_CHROMA = 0.005
+MAX_AB = 3.0
+CONTACT_RADIUS = 0.03
+MIN_CONTACT = 0.3
+BRIDGE_HIT = 0.2
+MIN_BRIDGE = 0.1
+TRACK_SAMPLES = 3000  # points per track for the contact test
 
 
 @dataclass
@@ -49,22 +65,29 @@ class Tracks:
         return {m: t for t, ms in enumerate(self.members) for m in ms}
 
 
-def _reproject_overlaps(src: ViewParts, dst: ViewParts, rng: np.random.Generator) -> dict[tuple[int, int], float]:
-    """Fraction of src part p's visible samples that land on dst part q."""
-    out: dict[tuple[int, int], float] = {}
-    Kinv = np.linalg.inv(src.K)
-    w2c = np.linalg.inv(dst.c2w)
-    H, W = dst.parts.shape
-    for p in src.part_ids():
-        ys, xs = np.nonzero((src.parts == p) & (src.depth > 0))
+def _world_samples(view: ViewParts, rng: np.random.Generator) -> dict[int, np.ndarray]:
+    """Per part, up to SAMPLES_PER_PART of its pixels with depth, unprojected (3 x N, world)."""
+    out = {}
+    Kinv = np.linalg.inv(view.K)
+    for p in view.part_ids():
+        ys, xs = np.nonzero((view.parts == p) & (view.depth > 0))
         if ys.size == 0:
             continue
         if ys.size > SAMPLES_PER_PART:
             pick = rng.choice(ys.size, SAMPLES_PER_PART, replace=False)
             ys, xs = ys[pick], xs[pick]
-        z = src.depth[ys, xs].astype(np.float64)
-        cam = (Kinv @ np.stack([xs, ys, np.ones_like(xs)]).astype(np.float64)) * z
-        world = src.c2w[:3, :3] @ cam + src.c2w[:3, 3:4]
+        cam = (Kinv @ np.stack([xs, ys, np.ones_like(xs)]).astype(np.float64)) * view.depth[ys, xs].astype(np.float64)
+        out[p] = view.c2w[:3, :3] @ cam + view.c2w[:3, 3:4]
+    return out
+
+
+def _reproject_overlaps(src: ViewParts, dst: ViewParts, rng: np.random.Generator) -> dict[tuple[int, int], float]:
+    """Fraction of src part p's visible samples that land on dst part q (fresh samples per
+    pair of views)."""
+    out: dict[tuple[int, int], float] = {}
+    w2c = np.linalg.inv(dst.c2w)
+    H, W = dst.parts.shape
+    for p, world in _world_samples(src, rng).items():
         cam_j = w2c[:3, :3] @ world + w2c[:3, 3:4]
         zj = cam_j[2]
         ahead = zj > 1e-6
@@ -134,7 +157,7 @@ def build_tracks(views: list[ViewParts], *, seed: int = 0) -> Tracks:
                 weight = max(frac, back) if min(frac, back) >= 0.1 else 0.0
                 if weight >= MIN_OVERLAP:
                     edges.append((weight, (an, p), (bn, q)))
-        members = join_pieces(_merge(nodes, edges), overlaps)
+        members = join_surfaces(join_pieces(_merge(nodes, edges), overlaps), views, overlaps, rng)
         method = "geometric"
     else:
         edges = _appearance_edges(views)
@@ -182,6 +205,100 @@ def join_pieces(tracks: list[list[tuple[str, int]]], overlaps: dict) -> list[lis
         tracks[j] = sorted(tracks[j] + tracks[i])
         del tracks[i]
     return sorted(tracks, key=lambda g: g[0])
+
+
+def _colours(views: list[ViewParts]) -> dict[tuple[str, int], np.ndarray]:
+    """Per (view, part): median chromaticity (r, g, b over their sum: free of shading) and
+    median Lab a, b."""
+    out = {}
+    for v in views:
+        lab = cv2.cvtColor(v.rgb, cv2.COLOR_RGB2LAB)
+        rgb = v.rgb.astype(np.float64) + 1.0
+        chroma = rgb / rgb.sum(axis=2, keepdims=True)
+        for p in v.part_ids():
+            m = v.parts == p
+            out[(v.name, p)] = np.concatenate([np.median(chroma[m], axis=0), np.median(lab[m][:, 1:], axis=0)])
+    return out
+
+
+def _near(a: np.ndarray, b: np.ndarray, radius: float) -> float:
+    """Share of points a (N x 3) with a point of b within about `radius`: b's cells of size
+    radius / 2 and their neighbours (no k-d tree in the dependencies)."""
+    cell = radius / 2
+    origin = np.minimum(a.min(axis=0), b.min(axis=0)) - 2 * cell
+    span = int(np.ceil(np.max(np.maximum(a.max(axis=0), b.max(axis=0)) - origin) / cell)) + 3
+
+    def key(ijk):
+        return (ijk[:, 0] * span + ijk[:, 1]) * span + ijk[:, 2]
+
+    ib = np.floor((b - origin) / cell).astype(np.int64)
+    offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    around = np.unique(key((ib[:, None, :] + offsets[None]).reshape(-1, 3)))
+    return float(np.isin(key(np.floor((a - origin) / cell).astype(np.int64)), around).mean())
+
+
+def _bridged(a: list[tuple[str, int]], b: list[tuple[str, int]], on: dict) -> float:
+    """Share of (member x of one track, other view u where the other track has members)
+    with at least BRIDGE_HIT of x's samples on the other track's members in u: how often
+    one view's region covers both."""
+    hits = cases = 0
+    for src, dst in ((a, b), (b, a)):
+        dst_in: dict[str, set[int]] = {}
+        for u, q in dst:
+            dst_in.setdefault(u, set()).add(q)
+        for v, p in src:
+            for u, qs in dst_in.items():
+                if u != v:
+                    cases += 1
+                    hits += sum(f for q, f in on.get((v, p, u), {}).items() if q in qs) >= BRIDGE_HIT
+    return hits / cases if cases else 0.0
+
+
+def join_surfaces(tracks: list[list[tuple[str, int]]], views: list[ViewParts], overlaps: dict,
+                  rng: np.random.Generator) -> list[list[tuple[str, int]]]:
+    """Third pass: a part the segmenter splits the same way in every view (the faces of a
+    box at a crease, a pot's outer and inner wall) ends in one track per surface, none
+    lying on another. Two tracks are one part's surfaces when they have one colour, touch
+    in 3-D and some views' regions cover both. Groups join by complete linkage (every
+    track of one alike, touching and bridged with every track of the other), pairs in
+    order of contact: single linkage would chain same-coloured neighbours (a bookcase's
+    sides and shelves) into one track."""
+    on: dict[tuple[str, int, str], dict[int, float]] = {}
+    for (an, p, bn, q), frac in overlaps.items():
+        on.setdefault((an, p, bn), {})[q] = frac
+    colour = _colours(views)
+    samples = {v.name: _world_samples(v, rng) for v in views}
+    points = []
+    for t in tracks:
+        pts = np.concatenate([samples[v][p] for v, p in t if p in samples[v]] or [np.zeros((3, 0))], axis=1).T
+        points.append(pts[rng.choice(len(pts), TRACK_SAMPLES, replace=False)] if len(pts) > TRACK_SAMPLES else pts)
+    everything = np.concatenate(points)
+    if not len(everything):
+        return tracks
+    radius = CONTACT_RADIUS * float(np.linalg.norm(everything.max(axis=0) - everything.min(axis=0))) / 2
+    med = [np.median([colour[m] for m in t], axis=0) for t in tracks]
+    alike: dict[tuple[int, int], float] = {}  # pair -> contact, for pairs that pass every test
+    for i in range(len(tracks)):
+        for j in range(i + 1, len(tracks)):
+            d = np.abs(med[i] - med[j])
+            if d[:3].sum() >= MAX_CHROMA or np.hypot(d[3], d[4]) >= MAX_AB or not len(points[i]) or not len(points[j]):
+                continue
+            contact = max(_near(points[i], points[j], radius), _near(points[j], points[i], radius))
+            if contact > MIN_CONTACT and _bridged(tracks[i], tracks[j], on) > MIN_BRIDGE:
+                alike[(i, j)] = contact
+    group = list(range(len(tracks)))
+    for i, j in sorted(alike, key=lambda ij: -alike[ij]):
+        gi, gj = group[i], group[j]
+        if gi == gj:
+            continue
+        a = [t for t in range(len(tracks)) if group[t] == gi]
+        b = [t for t in range(len(tracks)) if group[t] == gj]
+        if all((min(x, y), max(x, y)) in alike for x in a for y in b):
+            group = [gi if g == gj else g for g in group]
+    joined: dict[int, list[tuple[str, int]]] = {}
+    for t, g in enumerate(group):
+        joined.setdefault(g, []).extend(tracks[t])
+    return sorted((sorted(t) for t in joined.values()), key=lambda g: g[0])
 
 
 def _merge(nodes: list[tuple[str, int]], edges: list[tuple[float, tuple[str, int], tuple[str, int]]]) -> list[list[tuple[str, int]]]:
