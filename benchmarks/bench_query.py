@@ -1,18 +1,28 @@
-"""Query-stage client efficiency and per-part overhead.
+"""Query-stage client: our CPU per part, and how close the HTTP client comes to the ideal.
 
-    python benchmarks/bench_query.py [--objects 48] [--views 4] [--size 512]
+    python benchmarks/bench_query.py [--objects 96] [--views 4] [--size 512] [--in-flight 16 64 256]
 
-1. Against the loopback mock server (physlabel.vlm.fake_server) answering every request
-   after 100 ms, with --concurrency 16: the ideal is 16 / 0.1 s = 160 parts/s; prints the
-   throughput reached and its ratio to the ideal (target >= 0.90).
-2. With a backend that answers at once (a mock): seconds per part for reading the views,
-   composing and encoding the three panels, validation, caching and records (target <= 5 ms).
-Each run uses a fresh workspace and cache, so every call is made.
+Corpus: `physlabel synth` views (--size px), stored as JPEG like ABO's renders and photos
+(`--view-format png` keeps synth's PNGs), with the ground-truth part maps as the
+segmentation. Every run uses a fresh workspace and cache, and every panel differs, so
+each part is one call (the figures say so: calls = parts).
+
+1. CPU per part: the stage in this process (no panel workers) against a backend that
+   answers at once (a mock, FixedAnswer): reading the views, composing and encoding the
+   three panels, validation, the cache and the records, as process CPU seconds per part.
+2. Concurrency: against the loopback mock server (physlabel.vlm.fake_server, its own
+   process, answering every request after --delay s) with N requests in flight. Offered
+   = N / delay parts/s (the ideal); achieved = calls / wall seconds; efficiency = their
+   ratio. The client uses `--panel-workers` as the command's default does (the CPUs
+   available). CPU use of the client (all its processes) and of the server is reported,
+   so the point where this machine's cores saturate shows.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import shutil
 import subprocess
 import sys
@@ -20,15 +30,21 @@ import tempfile
 import time
 from pathlib import Path
 
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 
-def build(src: Path, objects: int, views: int, size: int) -> None:
-    """The synthetic corpus (`physlabel synth`): product-render-like views, ~9 parts a view."""
+def build(src: Path, objects: int, views: int, size: int, view_format: str = "jpeg") -> None:
+    """The synthetic corpus (`physlabel synth`): product-render-like views, re-saved as
+    JPEG (quality 95) for view_format jpeg, as ABO's renders and photos come."""
+    import cv2
+
     from physlabel.synth import synthesize
 
     synthesize(src, objects=objects, views=views, size=size, seed=1, progress=False)
+    if view_format == "jpeg":
+        for png in src.glob("*/[0-9]*.png"):  # the views, not gt/ or masks/
+            cv2.imwrite(str(png.with_suffix(".jpg")), cv2.imread(str(png)), [cv2.IMWRITE_JPEG_QUALITY, 95])
+            png.unlink()
 
 
 def fresh_workspace(template: Path, dest: Path):
@@ -43,59 +59,98 @@ def fresh_workspace(template: Path, dest: Path):
     return ws
 
 
+def parts_in(ws) -> int:
+    return sum(len(r["answers"]) for _, r in ws.iter_records("query"))
+
+
+def cpu_per_part(template: Path, dest: Path) -> dict:
+    from physlabel.stages.runner import run_stage
+    from physlabel.vlm.client import VLMClient
+
+    ws = fresh_workspace(template, dest)
+    stage = _real_path_stage()(backend="mock", panel_workers=0)
+    stage._client = VLMClient(FixedAnswer(), None, prompt_version=stage.prompt_version)
+    cpu0, t0 = time.process_time(), time.perf_counter()
+    run_stage(ws, stage, progress=False)
+    cpu, wall = time.process_time() - cpu0, time.perf_counter() - t0
+    n = parts_in(ws)
+    return {"parts": n, "cpu_ms_per_part": 1000 * cpu / n, "wall_ms_per_part": 1000 * wall / n}
+
+
+def _process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a running process (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) -> dict:
+    from physlabel.query.panel_pool import usable_cpus
+    from physlabel.query.stage import QueryStage
+    from physlabel.stages.runner import run_stage
+
+    ws = fresh_workspace(template, dest)
+    # The server runs in its own process, as a real one would; its CPU is counted apart.
+    server = subprocess.Popen([sys.executable, "-m", "physlabel.vlm.fake_server", "--delay", str(delay),
+                               "--model", "bench"], stdout=subprocess.PIPE, text=True)
+    try:
+        url = server.stdout.readline().strip()
+        stage = _real_path_stage()(backend="http", panel_workers=usable_cpus(),
+                                   backend_options={"url": url, "model": "bench", "concurrency": in_flight})
+        server_cpu0 = _process_cpu_s(server.pid)
+        self0, kids0 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        report = run_stage(ws, stage, progress=False)  # the panel workers exit at its end
+        seconds = time.perf_counter() - t0
+        self1, kids1 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        server_cpu = _process_cpu_s(server.pid) - server_cpu0
+    finally:
+        server.kill()
+        server.wait()
+    client_cpu = sum(getattr(b, k) - getattr(a, k) for a, b in ((self0, self1), (kids0, kids1))
+                     for k in ("ru_utime", "ru_stime"))
+    made, parts = ws.read_report("query")["calls_made"], parts_in(ws)
+    offered = in_flight / delay
+    return {"in_flight": in_flight, "parts": parts, "calls": made, "seconds": seconds,
+            "offered_parts_per_s": offered, "achieved_parts_per_s": made / seconds,
+            "efficiency": made / seconds / offered, "client_cores": client_cpu / seconds,
+            "server_cores": server_cpu / seconds, "done": report.counts["done"]}
+
+
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--objects", type=int, default=48)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--objects", type=int, default=96)
     ap.add_argument("--views", type=int, default=4)
     ap.add_argument("--size", type=int, default=512)
-    ap.add_argument("--concurrency", type=int, default=16)
-    ap.add_argument("--delay", type=float, default=0.1)
+    ap.add_argument("--in-flight", type=int, nargs="+", default=[16, 64, 256])
+    ap.add_argument("--delay", type=float, default=0.1, help="the server's answer time, seconds")
+    ap.add_argument("--view-format", choices=["jpeg", "png"], default="jpeg",
+                    help="how the views are stored: jpeg (as ABO renders and photos) or png (synth's own)")
     ap.add_argument("--json-out", default=None, help="also write the figures as JSON (benchmarks/run_all.py)")
     args = ap.parse_args()
 
     from physlabel.ingest import ingest
-    from physlabel.query.stage import QueryStage
-    from physlabel.stages.runner import run_stage
-    from physlabel.vlm.client import VLMClient
-
-    RealPathStage = _real_path_stage()
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        build(tmp / "src", args.objects, args.views, args.size)
+        build(tmp / "src", args.objects, args.views, args.size, args.view_format)
         ingest(tmp / "src", tmp / "template", progress=False)
-
-        ws = fresh_workspace(tmp / "template", tmp / "ws_http")
-        # The server runs in its own process, as a real one would, so its CPU is not ours.
-        server = subprocess.Popen([sys.executable, "-m", "physlabel.vlm.fake_server", "--delay", str(args.delay), "--model", "bench"],
-                                  stdout=subprocess.PIPE, text=True)
-        try:
-            url = server.stdout.readline().strip()
-            stage = QueryStage(backend="http", backend_options={"url": url, "model": "bench",
-                                                                  "concurrency": args.concurrency})
-            t0 = time.perf_counter()
-            report = run_stage(ws, stage, progress=False)
-            seconds = time.perf_counter() - t0
-        finally:
-            server.kill()
-        made = ws.read_report("query")["calls_made"]
-        parts = sum(len(r["answers"]) for _, r in ws.iter_records("query"))
-        ideal = args.concurrency / args.delay
-        rate = made / seconds
-        print(f"http: {made} calls for {parts} parts in {seconds:.2f} s = {rate:.1f} parts/s; "
-              f"ideal {ideal:.0f}/s; efficiency {rate / ideal:.3f} (target >= 0.90); done={report.counts['done']}")
-
-        ws = fresh_workspace(tmp / "template", tmp / "ws_fixed")
-        stage = RealPathStage(backend="mock")
-        stage._client = VLMClient(FixedAnswer(), None, prompt_version=stage.prompt_version)
-        t0 = time.perf_counter()
-        run_stage(ws, stage, progress=False)
-        per_part = (time.perf_counter() - t0) / sum(len(r["answers"]) for _, r in ws.iter_records("query"))
-        print(f"overhead: {per_part * 1000:.2f} ms per part for reading views, composing and encoding panels, "
-              f"validation, cache and records at {args.size}x{args.size} (target <= 5 ms)")
-        if args.json_out:
-            Path(args.json_out).write_text(json.dumps({"parts_per_s": rate, "ideal_parts_per_s": ideal,
-                                                       "efficiency": rate / ideal, "overhead_ms_per_part": per_part * 1000}))
+        cpu = cpu_per_part(tmp / "template", tmp / "ws")
+        print(f"our CPU per part: {cpu['cpu_ms_per_part']:.2f} ms ({cpu['wall_ms_per_part']:.2f} ms wall) over "
+              f"{cpu['parts']} parts: views, panels, encoding, validation, cache, records at "
+              f"{args.size}x{args.size}, {args.view_format} views (target <= 2 ms)")
+        runs = [concurrency_run(tmp / "template", tmp / "ws", n, args.delay) for n in args.in_flight]
+    print(f"{'in flight':>9} {'offered/s':>10} {'achieved/s':>11} {'efficiency':>10} {'client cores':>12} "
+          f"{'server cores':>12} {'calls':>6} {'parts':>6}")
+    for r in runs:
+        print(f"{r['in_flight']:>9} {r['offered_parts_per_s']:>10.0f} {r['achieved_parts_per_s']:>11.1f} "
+              f"{r['efficiency']:>10.3f} {r['client_cores']:>12.2f} {r['server_cores']:>12.2f} {r['calls']:>6} "
+              f"{r['parts']:>6}")
+    best = max(runs, key=lambda r: r["achieved_parts_per_s"])
+    print(f"saturation: at most {best['achieved_parts_per_s']:.0f} parts/s here ({best['in_flight']} in flight; "
+          f"client {best['client_cores']:.2f} + server {best['server_cores']:.2f} of {os.cpu_count()} cores)")
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps({"cpu": cpu, "runs": runs, "cpus": os.cpu_count(),
+                                                   "view_format": args.view_format}))
 
 
 def _real_path_stage():

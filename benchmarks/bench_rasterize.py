@@ -1,10 +1,12 @@
-"""Rasterize + write throughput for 512x512 views on one core, and peak memory vs views.
+"""Rasterize + write throughput for 512x512 views, and peak memory vs views.
 
-    python benchmarks/bench_rasterize.py [--views 200 400 800]
+    python benchmarks/bench_rasterize.py [--views 200 400 800] [--threads N]
 
 Builds a workspace of synthetic 512x512 objects (4 views, 5 parts each, ground-truth
-labels) in a temporary folder, then times `rasterize` alone in a fresh process per size
-and reports views/s and peak RSS. Peak memory should not grow with the number of views.
+labels, JPEG views as ABO's renders) in a temporary folder, then times `rasterize` alone
+in a fresh process per size, with one thread and with --threads (default: the command's,
+the CPUs available), and reports views/s and peak RSS. Peak memory should not grow with
+the number of views.
 """
 from __future__ import annotations
 
@@ -47,30 +49,33 @@ def build_source(src: Path, objects: int) -> None:
         (root / "gt" / "parts.json").write_text(json.dumps(parts_json))
 
 
-def child(ws: str) -> None:
+def child(ws: str, threads: int) -> None:
     import time
 
     os.environ["OMP_NUM_THREADS"] = "1"
-    from physlabel.stages.rasterize import RasterizeConfig, rasterize
+    from physlabel.stages.rasterize import RasterizeConfig, default_threads, rasterize
     from physlabel.workspace import Workspace
 
+    threads = threads or default_threads()
     t0 = time.perf_counter()
-    report = rasterize(Workspace.open(ws), RasterizeConfig(labels="gt", shard_size=500), force=True, progress=False)
+    report = rasterize(Workspace.open(ws), RasterizeConfig(labels="gt", shard_size=500), force=True, progress=False,
+                       threads=threads)
     seconds = time.perf_counter() - t0
     views = sum(1 for _ in Path(ws, "objects").glob("*/views/*.gt_parts.png"))
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps({"views": views, "seconds": seconds, "views_per_s": views / seconds, "peak_rss_mb": peak_mb,
-                      "done": report.counts["done"]}))
+    print(json.dumps({"views": views, "threads": threads, "seconds": seconds, "views_per_s": views / seconds,
+                      "peak_rss_mb": peak_mb, "done": report.counts["done"]}))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--views", type=int, nargs="+", default=[200, 400, 800])
+    ap.add_argument("--threads", type=int, default=0, help="rasterize --threads (0: its default)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     ap.add_argument("--json-out", default=None, help="also write the figures as JSON (benchmarks/run_all.py)")
     args = ap.parse_args()
     if args.child:
-        return child(args.child)
+        return child(args.child, args.threads)
     from physlabel.ingest import ingest
 
     results = []
@@ -79,17 +84,20 @@ def main() -> None:
             src, ws = Path(tmp, f"src{n}"), Path(tmp, f"ws{n}")
             build_source(src, n // 4)
             ingest(src, ws, progress=False)
-            # taskset pins the child to one core (the figure the issue asks for)
-            pin = ["taskset", "-c", "0"] if os.path.exists("/usr/bin/taskset") else []
-            out = subprocess.run(pin + [sys.executable, __file__, "--child", str(ws)], capture_output=True, text=True, check=True)
-            results.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    print(f"{'views':>6} {'seconds':>8} {'views/s':>8} {'peak RSS MB':>12}")
+            for threads in (1, args.threads):
+                out = subprocess.run([sys.executable, __file__, "--child", str(ws), "--threads", str(threads)],
+                                     capture_output=True, text=True, check=True)
+                results.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    print(f"{'views':>6} {'threads':>7} {'seconds':>8} {'views/s':>8} {'peak RSS MB':>12}")
     for r in results:
-        print(f"{r['views']:>6} {r['seconds']:>8.2f} {r['views_per_s']:>8.1f} {r['peak_rss_mb']:>12.1f}")
-    base = results[0]
-    for r in results[1:]:
-        print(f"peak memory ratio {r['views']}/{base['views']} views: {r['peak_rss_mb'] / base['peak_rss_mb']:.3f}")
-    print(f"target: >= 100 views/s on one core -> {'met' if min(r['views_per_s'] for r in results) >= 100 else 'NOT met'}")
+        print(f"{r['views']:>6} {r['threads']:>7} {r['seconds']:>8.2f} {r['views_per_s']:>8.1f} {r['peak_rss_mb']:>12.1f}")
+    threaded = [r for r in results if r["threads"] == results[1]["threads"]]
+    for r in threaded[1:]:
+        print(f"peak memory ratio {r['views']}/{threaded[0]['views']} views: "
+              f"{r['peak_rss_mb'] / threaded[0]['peak_rss_mb']:.3f}")
+    worst = min(r["views_per_s"] for r in threaded)
+    print(f"target: >= 300 views/s with {threaded[0]['threads']} threads -> {'met' if worst >= 300 else 'NOT met'} "
+          f"(worst {worst:.0f})")
     if args.json_out:
         Path(args.json_out).write_text(json.dumps(results))
 

@@ -1,15 +1,21 @@
 """Every stage's benchmark in one run, as one table of figures, targets and ratios.
 
-    python benchmarks/run_all.py [--quick] [--only synth,query,...]
+    python benchmarks/run_all.py [--quick] [--only synth,query,...] [--update-readme]
 
 Each benchmark runs in its own process (so peak memory is its own) with `--json-out`;
 this script collects the figures and prints them next to the targets of the issues, so a
 regression is visible at a glance. `--quick` uses smaller sizes (a smoke run, minutes).
+`--update-readme` stores the figures of the stages it ran in benchmarks/results.json
+(with the machine and the date) and rewrites the README's benchmark table from that
+file, so the table is never typed by hand.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
+import re
 import subprocess
 import sys
 import tempfile
@@ -17,14 +23,18 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+RESULTS = HERE / "results.json"
+README = HERE.parent / "README.md"
+TABLE_START, TABLE_END = "<!-- benchmarks:start -->", "<!-- benchmarks:end -->"
 
 # name -> (script, full args, quick args)
 BENCHMARKS = {
     "synth": ("bench_synth.py", ["--objects", "24", "96"], ["--objects", "6", "24"]),
     "segment": ("bench_segment.py", ["--size", "512", "--views", "16", "--quality", "--seeds", "0", "7", "3"],
                 ["--size", "512", "--views", "4"]),
-    "query": ("bench_query.py", ["--objects", "48"], ["--objects", "12"]),
-    "rasterize": ("bench_rasterize.py", ["--views", "200", "800"], ["--views", "100", "400"]),
+    "query": ("bench_query.py", ["--objects", "96"], ["--objects", "24", "--in-flight", "16", "64"]),
+    "rasterize": ("bench_rasterize.py", ["--views", "400", "1600"], ["--views", "100", "400"]),
+    "pipeline": ("bench_pipeline.py", ["--objects", "48"], ["--objects", "8"]),
     "train": ("bench_train.py", ["--crop", "112", "--depth", "8", "--epochs", "3"], ["--crop", "56", "--epochs", "2"]),
     "predict": ("bench_predict.py", [], ["--images", "4", "--repeats", "1"]),
 }
@@ -54,14 +64,37 @@ def rows(name: str, f) -> list[tuple[str, str, str, str]]:
                             check(q["foreground_iou"] >= 0.90)))
         return out
     if name == "query":
-        return [("HTTP efficiency vs ideal (100 ms server, 16 in flight)", f"{f['efficiency']:.3f}", ">= 0.90", check(f["efficiency"] >= 0.9)),
-                ("overhead ms per part", f"{f['overhead_ms_per_part']:.2f}", "<= 5", check(f["overhead_ms_per_part"] <= 5))]
+        runs = {r["in_flight"]: r for r in f["runs"]}
+        out = [(f"our CPU per part ({f['view_format']} views, 1 process)", f"{f['cpu']['cpu_ms_per_part']:.2f} ms",
+                "<= 2 ms", check(f["cpu"]["cpu_ms_per_part"] <= 2))]
+        for n, r in runs.items():
+            target = {16: 0.95, 64: 0.90}.get(n)
+            out.append((f"HTTP efficiency, {n} in flight (100 ms server; {r['offered_parts_per_s']:.0f} parts/s offered)",
+                        f"{r['efficiency']:.3f} ({r['achieved_parts_per_s']:.0f}/s)",
+                        f">= {target}" if target else "reported", check(r["efficiency"] >= target) if target else ""))
+        best = max(runs.values(), key=lambda r: r["achieved_parts_per_s"])
+        out.append(("saturation: most parts/s achieved (client + server cores busy)",
+                    f"{best['achieved_parts_per_s']:.0f} ({best['client_cores']:.2f} + {best['server_cores']:.2f})",
+                    "reported", f"{f['cpus']} cores"))
+        return out
     if name == "rasterize":
-        first, last = f[0], f[-1]
-        worst = min(r["views_per_s"] for r in f)
-        return [("views/s at 512x512 (1 core, worst size)", f"{worst:.1f}", ">= 100", check(worst >= 100)),
-                (f"peak RSS ratio {last['views']}/{first['views']} views", f"{last['peak_rss_mb'] / first['peak_rss_mb']:.2f}",
-                 "~1 (flat)", check(last["peak_rss_mb"] / first["peak_rss_mb"] < 1.3))]
+        threaded = [r for r in f if r["threads"] > 1] or f
+        single = [r for r in f if r["threads"] == 1]
+        first, last = threaded[0], threaded[-1]
+        worst = min(r["views_per_s"] for r in threaded)
+        out = [(f"views/s at 512x512 ({first['threads']} threads, worst size)", f"{worst:.1f}", ">= 300", check(worst >= 300))]
+        if single and single is not threaded:
+            out.append(("views/s at 512x512 (1 thread)", f"{min(r['views_per_s'] for r in single):.1f}", "reported", ""))
+        out.append((f"peak RSS ratio {last['views']}/{first['views']} views", f"{last['peak_rss_mb'] / first['peak_rss_mb']:.2f}",
+                    "~1 (flat)", check(last["peak_rss_mb"] / first["peak_rss_mb"] < 1.3)))
+        return out
+    if name == "pipeline":
+        total = sum(f["seconds"].values())
+        shares = ", ".join(f"{k} {v / total:.0%}" for k, v in f["seconds"].items())
+        return [(f"objects/hour, whole run ({f['objects']} objects x {f['views']} views, {f['size']} px, "
+                 f"{f['concurrency']} in flight)", f"{f['objects_per_hour']:.0f}", "reported", ""),
+                ("share of the time per stage", shares, "reported", ""),
+                ("query parts/s within the run", f"{f['query_parts_per_s']:.0f}", "reported", "")]
     if name == "train":
         return [(f"epoch s without / with feature cache (tiny, crop {f['crop']})",
                  f"{f['epoch_s_no_cache']:.2f} / {f['epoch_s_cache']:.2f}", "reported", f"ratio {f['ratio']:.2f}x")]
@@ -77,12 +110,62 @@ def rows(name: str, f) -> list[tuple[str, str, str, str]]:
     raise KeyError(name)
 
 
+def machine() -> str:
+    """This machine in a few words: CPU model, cores, memory (Linux /proc)."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        found = re.search(r"model name\s*:\s*(.+)", Path("/proc/cpuinfo").read_text())
+        cpu = found.group(1).strip() if found else cpu
+        mem_kb = int(re.search(r"MemTotal:\s*(\d+)", Path("/proc/meminfo").read_text()).group(1))
+        memory = f", {mem_kb / 2 ** 20:.0f} GiB"
+    except (OSError, AttributeError):
+        memory = ""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"{cpu}, {cores} cores{memory}, no GPU" if "gpu" not in cpu.lower() else f"{cpu}, {cores} cores{memory}"
+
+
+def readme_table(results: dict) -> str:
+    """The README's table: every stored stage's rows, each group naming where and when."""
+    lines = [TABLE_START, "| stage | figure | value | target | verdict |", "|---|---|---|---|---|"]
+    sources = []
+    for name in BENCHMARKS:
+        entry = results.get(name)
+        if entry is None:
+            continue
+        source = f"{entry['machine']}, {entry['date']}{' (--quick)' if entry.get('quick') else ''}"
+        if source not in sources:
+            sources.append(source)
+        mark = "" if len(sources) == 1 else f" [{sources.index(source) + 1}]"
+        for figure, value, target, verdict in rows(name, entry["figures"]):
+            lines.append(f"| {name}{mark} | {figure} | {value} | {target} | {verdict} |")
+    notes = [f"Measured on {sources[0]}."] if len(sources) == 1 else \
+        [f"[{i}] measured on {s}." for i, s in enumerate(sources, 1)]
+    return "\n".join(lines + [""] + notes + [TABLE_END])
+
+
+def update_readme(ran: dict, quick: bool) -> None:
+    results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
+    stamp = {"machine": machine(), "date": time.strftime("%Y-%m-%d"), "quick": quick}
+    results.update({name: {**stamp, "figures": figures} for name, figures in ran.items()})
+    RESULTS.write_text(json.dumps(results, indent=1) + "\n")
+    text = README.read_text()
+    if TABLE_START not in text or TABLE_END not in text:
+        raise SystemExit(f"{README} has no {TABLE_START} ... {TABLE_END} block to rewrite")
+    head, rest = text.split(TABLE_START, 1)
+    README.write_text(head + readme_table(results) + rest.split(TABLE_END, 1)[1])
+    print(f"wrote {RESULTS.name} and the README table", file=sys.stderr)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smaller sizes (smoke run)")
     ap.add_argument("--only", default=",".join(BENCHMARKS), help="comma-separated subset")
+    ap.add_argument("--update-readme", action="store_true",
+                    help="store the figures in benchmarks/results.json and rewrite the README's table")
     args = ap.parse_args()
     table: list[tuple[str, str, str, str, str]] = []
+    ran: dict[str, object] = {}
+    print(f"machine: {machine()}", file=sys.stderr)
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.only.split(","):
             script, full, quick = BENCHMARKS[name]
@@ -94,7 +177,8 @@ def main() -> None:
             if proc.returncode != 0 or not out.is_file():
                 table.append((name, "benchmark failed", proc.stderr.strip().splitlines()[-1:][0] if proc.stderr.strip() else "", "", "FAILED"))
                 continue
-            for figure, value, target, verdict in rows(name, json.loads(out.read_text())):
+            ran[name] = json.loads(out.read_text())
+            for figure, value, target, verdict in rows(name, ran[name]):
                 table.append((name, figure, value, target, verdict))
             print(f"{name}: {seconds:.0f} s", file=sys.stderr)
     widths = [max(len(r[i]) for r in table + [("stage", "figure", "value", "target", "verdict")]) for i in range(5)]
@@ -103,6 +187,8 @@ def main() -> None:
     print("  ".join("-" * w for w in widths))
     for r in table:
         print(line(r))
+    if args.update_readme and ran:
+        update_readme(ran, args.quick)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import click
 
+from physlabel.errors import UserError
+from physlabel.query.panel_pool import usable_cpus
 from physlabel.query.stage import QueryStage
 from physlabel.stages.runner import run_stage
 from physlabel.workspace import Workspace
@@ -21,11 +23,15 @@ from physlabel.cli.vlm_options import backend_options, pop_vlm_options, vlm_opti
 @click.option("--panel-format", type=click.Choice(["jpeg", "png"]), default="jpeg", show_default=True)
 @click.option("--save-panels", is_flag=True, help="Keep the query images under objects/<id>/query/.")
 @click.option("--prompt-version", default="query_v1", show_default=True, help="Template in prompts/.")
+@click.option("--panel-workers", type=click.IntRange(0), default=None, metavar="N",
+              help="Processes that read views and build the panels while this one keeps the requests in "
+                   "flight (0: build them here) [default: the CPUs available with --backend http and "
+                   "--workers 1, else 0]. docs/scale.md")
 @force_option
 @workers_option
 @executor_options
 @quiet_option
-def query(ws, min_confidence, panel_size, panel_format, save_panels, prompt_version, force, workers,
+def query(ws, min_confidence, panel_size, panel_format, save_panels, prompt_version, panel_workers, force, workers,
           executor, ray_address, cpus_per_worker, gpus_per_worker, quiet, **opts):
     """Ask a vision-language model for each part's material and Shore range.
 
@@ -39,9 +45,15 @@ def query(ws, min_confidence, panel_size, panel_format, save_panels, prompt_vers
     options = backend_options(**vlm, table=workspace.materials)
     if backend == "mock":
         click.echo("query: mock backend - answers come from ground truth (or a colour rule), not a model", err=True)
+    one_process = workers == 1 and executor == "local"
+    if panel_workers and not one_process:
+        raise UserError("--panel-workers applies to one local process (--workers 1, --executor local); "
+                        "with several workers each one builds its own panels")
+    if panel_workers is None:
+        panel_workers = usable_cpus() if backend == "http" and one_process else 0
     stage = QueryStage(backend=backend, backend_options=options, min_confidence=min_confidence,
                        panel_size=panel_size, panel_format=panel_format, save_panels=save_panels,
-                       prompt_version=prompt_version)
+                       prompt_version=prompt_version, panel_workers=panel_workers)
     report = run_stage(workspace, stage, force=force, workers=workers, progress=not quiet,
                        **executor_kwargs(executor, ray_address, cpus_per_worker, gpus_per_worker))
     summary = workspace.read_report("query") or {}

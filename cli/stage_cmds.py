@@ -33,9 +33,12 @@ def rasterize_options(f):
 @click.command("rasterize")
 @click.argument("ws", type=click.Path(file_okay=False))
 @rasterize_options
+@click.option("--threads", type=click.IntRange(1), default=None,
+              help="Objects painted and encoded at once [default: the CPUs available, at most 8]. "
+                   "The shards are the same whatever the count.")
 @force_option
 @quiet_option
-def rasterize(ws, labels, shard_size, youngs, license, color_column, force, quiet):
+def rasterize(ws, labels, shard_size, youngs, license, color_column, threads, force, quiet):
     """Paint physical values into per-view maps and write Parquet shards to WS/shards/.
 
     Per part: material-table lookup (density, Poisson ratio, friction), Shore -> Young's
@@ -44,6 +47,6 @@ def rasterize(ws, labels, shard_size, youngs, license, color_column, force, quie
     """
     config = RasterizeConfig(labels=labels, shard_size=shard_size, youngs=youngs, license=license,
                              color_column=color_column)
-    report = rasterize_ws(Workspace.open(ws), config, force=force, progress=not quiet)
+    report = rasterize_ws(Workspace.open(ws), config, force=force, progress=not quiet, threads=threads)
     click.echo(f"shards: {Workspace.open(ws).root / 'shards' / 'data'}")
     finish(report)

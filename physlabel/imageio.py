@@ -85,16 +85,25 @@ def load_image(path: str | Path, *, max_pixels: int = MAX_PIXELS, data: bytes | 
     return LoadedImage(rgb=rgb, alpha=alpha, data=buf.tobytes(), ext=".png", reencoded=True)
 
 
-def decode_rgb(data: bytes) -> np.ndarray:
-    """H x W x 3 uint8 RGB from encoded bytes stored in a workspace."""
+def decode_bgr(data: bytes) -> np.ndarray:
+    """H x W x 3 uint8 BGR (OpenCV's order) from encoded bytes stored in a workspace."""
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise ItemError("stored image is not decodable")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
+
+
+def decode_rgb(data: bytes) -> np.ndarray:
+    """H x W x 3 uint8 RGB from encoded bytes stored in a workspace."""
+    return cv2.cvtColor(decode_bgr(data), cv2.COLOR_BGR2RGB)
 
 
 def read_rgb(path: str | Path) -> np.ndarray:
     return decode_rgb(Path(path).read_bytes())
+
+
+def read_bgr(path: str | Path) -> np.ndarray:
+    return decode_bgr(Path(path).read_bytes())
 
 
 def _imread(path: Path, data: bytes | None, flags: int) -> np.ndarray | None:
@@ -128,9 +137,15 @@ def read_label_png(path: str | Path, *, data: bytes | None = None) -> np.ndarray
     return img.astype(np.int32)
 
 
+# Id maps are piecewise constant: run-length deflate on unfiltered rows is 4x faster to
+# write and 15x faster to read than the default filters, and smaller (benchmarks/bench_rasterize.py).
+_LABEL_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
+              cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+
+
 def write_label_png(ids: np.ndarray) -> bytes:
     dtype = np.uint8 if int(ids.max(initial=0)) < 256 else np.uint16
-    ok, buf = cv2.imencode(".png", ids.astype(dtype), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, buf = cv2.imencode(".png", ids.astype(dtype, copy=False), _LABEL_PNG)
     if not ok:
         raise ItemError("id map could not be encoded")
     return buf.tobytes()

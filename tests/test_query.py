@@ -169,8 +169,9 @@ def test_three_panels():
     parts[30:40, 30:40] = 2  # a small part: the close-up must be mostly this part
     rgb = f.view_rgba(parts, 0)[:, :, :3]
     image = compose_panels(rgb, parts, 2, panel=64)
-    assert image.shape == (64, 3 * 64 + 4, 3)
-    whole, highlighted, crop = image[:, :64], image[:, 66:130], image[:, 132:]
+    assert image.shape == (64, 3 * 64, 3)
+    whole, highlighted, crop = image[:, :62], image[:, 64:126], image[:, 128:]
+    assert (image[:, 62:64] == 255).all() and (image[:, 126:128] == 255).all()  # white separators
     assert highlighted.mean() < whole.mean()  # the other part and the background are dimmed
     assert (highlighted[..., 0] > 200).sum() > (highlighted[..., 1] > 200).sum()  # red outline
     grey = np.array([120, 120, 130])

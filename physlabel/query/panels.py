@@ -1,25 +1,26 @@
 """The three-panel query image: whole object | part highlighted | tight crop of the part.
 
-Per view, the whole-object panel, its dimmed copy, the part map at panel resolution and
-the canvas (whole panel and separators in place) are made once, in BGR, the order the
-JPEG encoder takes; each part then costs a select and a contour inside the part's box,
-one crop and one encode (benchmarks/bench_query.py).
+Per view, the whole-object panel (and its JPEG encoding), its dimmed copy and the part
+map at panel resolution are made once, in BGR, the order the JPEG encoder takes; each
+part then costs a select and a contour inside the part's box, one crop and the encoding
+of its two panels (benchmarks/bench_query.py).
 """
 from __future__ import annotations
 
 import cv2
 import numpy as np
 
+from physlabel.query.jpeg_rows import MCU, JpegRows, encode_rows, splice
+
 DIM = 0.35  # brightness kept by the other parts in the highlighted panel
 OUTLINE = (255, 40, 40)  # RGB
 _OUTLINE_BGR = OUTLINE[::-1]
+SEPARATOR = 2  # white columns between panels
 
 
 def _bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
-    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-    if rows.size == 0:
-        return None
-    return int(cols[0]), int(rows[0]), int(cols[-1]) + 1, int(rows[-1]) + 1
+    x, y, w, h = cv2.boundingRect(mask.view(np.uint8))
+    return None if w == 0 else (x, y, x + w, y + h)
 
 
 def _square(box: tuple[int, int, int, int] | None, shape: tuple[int, int], margin: float) -> tuple[int, int, int]:
@@ -48,51 +49,84 @@ def _crop(image: np.ndarray, square: tuple[int, int, int], size: int, *, fill: i
 
 
 class PanelComposer:
-    """Three-panel images for every part of one view."""
+    """Three-panel images for every part of one view, side by side (3 x panel wide; the
+    last SEPARATOR columns of the first two panels are white)."""
 
-    def __init__(self, rgb: np.ndarray, parts: np.ndarray, *, foreground: np.ndarray | None = None,
+    def __init__(self, bgr: np.ndarray, parts: np.ndarray, *, foreground: np.ndarray | None = None,
                  panel: int = 336, margin: float = 0.15):
-        self.parts, self.panel, self.margin = parts, panel, margin
-        self.bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)  # once a view, not once a part
+        self.bgr, self.panel, self.margin = bgr, panel, margin
+        # uint8 ids where they fit: the per-part comparisons read a quarter of the bytes
+        self.parts = parts.astype(np.uint8) if 0 <= parts.min(initial=0) and parts.max(initial=0) < 256 else parts
         obj = foreground if foreground is not None else parts > 0
         self.obj_square = _square(_bbox(obj | (parts > 0)), parts.shape, 0.05)
-        self.whole = _crop(self.bgr, self.obj_square, panel)
+        self.whole = _crop(bgr, self.obj_square, panel)
+        self.first = self.whole.copy()
+        self.first[:, panel - SEPARATOR:] = 255
         self.dimmed = cv2.convertScaleAbs(self.whole, alpha=DIM, beta=255 * (1 - DIM) * 0.3)
-        self.small_parts = _crop(parts.astype(np.int32), self.obj_square, panel, fill=0,
-                                 interpolation=cv2.INTER_NEAREST)
-        self.canvas = np.full((panel, 3 * panel + 4, 3), 255, np.uint8)
-        self.canvas[:, :panel] = self.whole
+        self.small_parts = _crop(self.parts, self.obj_square, panel, fill=0, interpolation=cv2.INTER_NEAREST)
+        # the part's panels (highlighted | crop), reused: only the last part's box is restored
+        self.rest = np.empty((panel, 2 * panel, 3), np.uint8)
+        self.rest[:, :panel] = self.dimmed
+        self.rest[:, panel - SEPARATOR:panel] = 255
+        self._dirty: tuple[int, int, int, int] | None = None
         self._thickness = max(1, panel // 150)
+        self._first_rows: dict[int, JpegRows] = {}  # quality -> the first panel's JPEG runs
+
+    def part_ids(self) -> list[int]:
+        """The ids (> 0) present in the view, ascending."""
+        if self.parts.dtype == np.uint8:  # one histogram pass, no int64 copy
+            counts = cv2.calcHist([self.parts], [0], None, [256], [0, 256]).ravel()
+        else:
+            counts = np.bincount(self.parts.ravel())
+        return [int(i) for i in np.flatnonzero(counts[1:]) + 1]
+
+    @classmethod
+    def from_rgb(cls, rgb: np.ndarray, parts: np.ndarray, **kw) -> "PanelComposer":
+        return cls(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), parts, **kw)
 
     def _fill(self, part_id: int) -> np.ndarray:
-        """The canvas (BGR) for one part; valid until the next call."""
+        """The highlighted and crop panels (BGR) for one part; valid until the next call."""
         p = self.panel
-        highlighted = self.dimmed.copy()
+        highlighted = self.rest[:, :p]
+        if self._dirty is not None:
+            x0, y0, x1, y1 = self._dirty
+            highlighted[y0:y1, x0:x1] = self.dimmed[y0:y1, x0:x1]
+            highlighted[y0:y1, p - SEPARATOR:] = 255
         small = self.small_parts == part_id
         box = _bbox(small)
         if box is not None:  # the select and the contour need only the part's box
             x0, y0, x1, y1 = box
-            inside = small[y0:y1, x0:x1]
-            np.copyto(highlighted[y0:y1, x0:x1], self.whole[y0:y1, x0:x1], where=inside[:, :, None])
-            contours, _ = cv2.findContours(inside.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE,
-                                           offset=(x0, y0))
+            inside = small[y0:y1, x0:x1].view(np.uint8)
+            # in place, into the view of the buffer (numpy's masked copyto is ~100x slower)
+            cv2.copyTo(self.whole[y0:y1, x0:x1], inside, highlighted[y0:y1, x0:x1])
+            contours, _ = cv2.findContours(inside, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(x0, y0))
             cv2.drawContours(highlighted, contours, -1, _OUTLINE_BGR, self._thickness)
-        self.canvas[:, p + 2:2 * p + 2] = highlighted
+            grow = self._thickness + 1  # the outline reaches past the box
+            self._dirty = (max(x0 - grow, 0), max(y0 - grow, 0), min(x1 + grow, p), min(y1 + grow, p))
+            highlighted[:, p - SEPARATOR:] = 255
         square = _square(_bbox(self.parts == part_id), self.parts.shape, self.margin)
-        self.canvas[:, 2 * p + 4:] = _crop(self.bgr, square, p)
-        return self.canvas
+        self.rest[:, p:] = _crop(self.bgr, square, p)
+        return self.rest
 
     def compose(self, part_id: int) -> np.ndarray:
-        """panel x (3 * panel + 4) x 3 uint8 RGB (a new array)."""
-        return cv2.cvtColor(self._fill(part_id), cv2.COLOR_BGR2RGB)
+        """panel x 3 panel x 3 uint8 RGB (a new array)."""
+        return cv2.cvtColor(np.hstack([self.first, self._fill(part_id)]), cv2.COLOR_BGR2RGB)
 
     def encoded(self, part_id: int, fmt: str = "jpeg", quality: int = 90) -> tuple[bytes, str]:
-        """The part's three-panel image, encoded: what the query stage sends."""
-        return _encode_bgr(self._fill(part_id), fmt, quality)
+        """The part's three-panel image, encoded: what the query stage sends. A JPEG of
+        whole MCUs reuses the first panel's encoding (query/jpeg_rows.py): the same bytes
+        as encoding the whole canvas, for two thirds of the work."""
+        rest = self._fill(part_id)
+        if fmt != "jpeg" or self.panel % MCU:
+            return _encode_bgr(np.hstack([self.first, rest]), fmt, quality)
+        first = self._first_rows.get(quality)
+        if first is None:
+            first = self._first_rows[quality] = encode_rows(self.first, self.panel, quality)
+        return splice([first, encode_rows(rest, self.panel, quality)], [1, 2]), "image/jpeg"
 
 
 def compose_panels(rgb: np.ndarray, parts: np.ndarray, part_id: int, **kw) -> np.ndarray:
-    return PanelComposer(rgb, parts, **kw).compose(part_id)
+    return PanelComposer.from_rgb(rgb, parts, **kw).compose(part_id)
 
 
 def encode(image: np.ndarray, fmt: str = "jpeg", quality: int = 90) -> tuple[bytes, str]:

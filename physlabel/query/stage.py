@@ -10,17 +10,20 @@ import collections
 import logging
 import socket
 import statistics
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import cv2
 import numpy as np
 
 from physlabel.errors import ItemError, TransientError, UserError
 from physlabel.fsutil import atomic_write_bytes
-from physlabel.imageio import load_mask, read_label_png, read_rgb
+from physlabel.imageio import load_mask, read_bgr, read_label_png
 from physlabel.labels import gt_truth_of_parts
 from physlabel.query.panels import PanelComposer
+from physlabel.query.panel_pool import close_panel_pools, panel_pool
+from physlabel.stages.executors import map_ordered
 from physlabel.identity import fingerprint
 from physlabel.vlm.base import TRANSIENT_KINDS, VLMRequest, backend_identity, build_backend
 from physlabel.vlm.cache import CallCache
@@ -103,7 +106,7 @@ class QueryStage(VLMStage):
     upstream = "segment"
 
     def __init__(self, *, min_confidence: float = 0.5, panel_size: int = 336, panel_format: str = "jpeg",
-                 save_panels: bool = False, prompt_version: str = "query_v1", **kw: Any):
+                 save_panels: bool = False, prompt_version: str = "query_v1", panel_workers: int = 0, **kw: Any):
         if not 0 <= min_confidence <= 1:
             raise UserError("--min-confidence must lie in [0, 1]")
         if panel_size < 32:
@@ -112,7 +115,14 @@ class QueryStage(VLMStage):
         render(prompt_version, vocabulary="")  # the template must exist
         self.min_confidence, self.panel_size, self.panel_format = min_confidence, panel_size, panel_format
         self.save_panels = save_panels
+        if panel_workers < 0:
+            raise UserError("--panel-workers must be 0 or more")
+        self.panel_workers = panel_workers  # processes building panels (query/panel_pool.py); 0: in the caller
         super().__init__(**kw)
+
+    def close(self) -> None:
+        """At the end of the stage (runner.run_stage): the panel worker processes exit."""
+        close_panel_pools()
 
     def config(self) -> dict[str, Any]:
         return {**self.backend_config(), "min_confidence": self.min_confidence, "panel_size": self.panel_size,
@@ -121,67 +131,36 @@ class QueryStage(VLMStage):
     def summary(self, ws: Workspace) -> dict[str, Any]:
         return query_report(ws)
 
-    def _requests(self, ws: Workspace, object_id: str, failed: list[dict]) -> Iterator[tuple[dict[str, Any], VLMRequest]]:
-        """(item, request) per part, yielded as each panel is composed; bad views go to `failed`."""
+    def _panel_jobs(self, ws: Workspace, object_id: str) -> list["PanelJob"]:
         record = ws.object_record(object_id)
         segment = ws.read_record("segment", object_id) or {}
-        vocabulary = ws.materials.names
-        prompt = render(self.prompt_version, vocabulary="\n".join(f"- {m}" for m in vocabulary))
-        schema = part_schema(vocabulary)
-        gt_parts = (record.get("gt") or {}).get("parts")
-        mock = self.is_mock
+        jobs = []
         for view in record["views"]:
             seg = segment.get("views", {}).get(view["name"])
-            if not seg or seg.get("status") != "ok":
-                continue
-            try:
-                rgb = read_rgb(ws.object_file(object_id, view["image"]))
-                parts = read_label_png(ws.object_file(object_id, seg["parts"]))
-                fg = load_mask(ws.object_file(object_id, seg["foreground"])) if seg.get("foreground") else None
-            except (ItemError, OSError) as exc:
-                failed.append({"view": view["name"], "reason": str(exc)})
-                continue
-            hints_for = self._mock_hints(ws, object_id, view, rgb, parts, gt_parts) if mock else (lambda pid: {})
-            composer = PanelComposer(rgb, parts, foreground=fg, panel=self.panel_size)
-            counts = np.bincount(parts.ravel())
-            for pid in np.flatnonzero(counts).tolist():
-                if pid == 0:
-                    continue
-                data, mime = composer.encoded(pid, self.panel_format)
-                if self.save_panels:
-                    ext = "png" if self.panel_format == "png" else "jpg"
-                    atomic_write_bytes(ws.object_dir(object_id) / "query" / f"{view['name']}_p{pid}.{ext}", data)
-                yield ({"view": view["name"], "part": pid},
-                       VLMRequest(images=[data], mime=mime, prompt=prompt, schema=schema, task="query",
-                                  choices={"material": vocabulary}, hints=hints_for(pid)))
-
-    @staticmethod
-    def _mock_hints(ws: Workspace, object_id: str, view: dict, rgb: np.ndarray, parts: np.ndarray,
-                    gt_parts: dict | None):
-        """part id -> what only the mock backend may know (ground truth, a stable key, the mean
-        colour); a real model gets the image and the prompt alone."""
-        truth, gt_map = gt_truth_of_parts(ws, object_id, view, parts)
-
-        def hints(pid: int) -> dict[str, Any]:
-            out: dict[str, Any] = {"key": f"{object_id}/{view['name']}/{pid}",
-                                   "mean_rgb": [round(c, 1) for c in cv2.mean(rgb, mask=(parts == pid).astype(np.uint8))[:3]]}
-            if pid in truth:
-                out["truth"] = truth[pid]
-                gt_part = _gt_part_for(gt_parts, truth[pid], gt_map, parts, pid)
-                if gt_part:
-                    out["truth_shore"], out["truth_scale"] = gt_part.get("shore"), gt_part.get("shore_scale")
-            return out
-        return hints
+            if seg and seg.get("status") == "ok":
+                jobs.append(PanelJob(str(ws.root), object_id, view, seg, self.panel_size, self.panel_format,
+                                     self.save_panels, self.is_mock))
+        return jobs
 
     def process(self, ws: Workspace, object_id: str) -> dict[str, Any]:
         client = self.client_for(ws)
         vocabulary = ws.materials.names
+        prompt = render(self.prompt_version, vocabulary="\n".join(f"- {m}" for m in vocabulary))
+        schema = part_schema(vocabulary)
         parses = lambda text: validate_part_answer(text, vocabulary, 0.0).answer is not None
         failed_views: list[dict] = []
         items, futures = [], []
-        for item, request in self._requests(ws, object_id, failed_views):
-            items.append(item)
-            futures.append(client.submit(request, parses))  # on the wire while the next panel is composed
+        jobs = self._panel_jobs(ws, object_id)
+        # Views come back in order as they are built (in panel worker processes when there
+        # are any); a part's call is on the wire while the next view's panels are made.
+        for panels, failure in map_ordered(panel_pool(self.panel_workers), view_panels, jobs, ahead=max(1, len(jobs))):
+            if failure is not None:
+                failed_views.append(failure)
+            for item, data, mime, hints in panels:
+                items.append(item)
+                futures.append(client.submit(VLMRequest(images=[data], mime=mime, prompt=prompt, schema=schema,
+                                                        task="query", choices={"material": vocabulary}, hints=hints),
+                                             parses))
         if not items:
             raise ItemError("no segmented parts to query" + (f" ({failed_views[0]['reason']})" if failed_views else ""))
         results = [f.result() for f in futures]
@@ -205,6 +184,60 @@ class QueryStage(VLMStage):
             kind, error = invalid_kind(result, checked.error)
             return {**base, "status": INVALID, "error_kind": kind, "error": error, "raw": result.text[:500]}
         return {**base, **checked.answer, "status": checked.status}
+
+
+@dataclass(frozen=True)
+class PanelJob:
+    """What building one view's panels needs: small and picklable, for a worker process."""
+
+    root: str
+    object_id: str
+    view: dict[str, Any]
+    segment: dict[str, Any]
+    panel_size: int
+    panel_format: str
+    save_panels: bool
+    mock: bool
+
+
+def view_panels(job: PanelJob) -> tuple[list[tuple[dict[str, Any], bytes, str, dict[str, Any]]], dict | None]:
+    """(item, encoded image, MIME type, mock hints) per part of one view, and the view's
+    failure (a missing or unreadable file) or None."""
+    ws, object_id, view, seg = Workspace(Path(job.root)), job.object_id, job.view, job.segment
+    try:
+        bgr = read_bgr(ws.object_file(object_id, view["image"]))
+        parts = read_label_png(ws.object_file(object_id, seg["parts"]))
+        fg = load_mask(ws.object_file(object_id, seg["foreground"])) if seg.get("foreground") else None
+    except (ItemError, OSError) as exc:
+        return [], {"view": view["name"], "reason": str(exc)}
+    hints_for = _mock_hints(ws, object_id, view, bgr, parts) if job.mock else (lambda pid: {})
+    composer = PanelComposer(bgr, parts, foreground=fg, panel=job.panel_size)
+    out = []
+    for pid in composer.part_ids():
+        data, mime = composer.encoded(pid, job.panel_format)
+        if job.save_panels:
+            ext = "png" if job.panel_format == "png" else "jpg"
+            atomic_write_bytes(ws.object_dir(object_id) / "query" / f"{view['name']}_p{pid}.{ext}", data)
+        out.append(({"view": view["name"], "part": pid}, data, mime, hints_for(pid)))
+    return out, None
+
+
+def _mock_hints(ws: Workspace, object_id: str, view: dict, bgr: np.ndarray, parts: np.ndarray):
+    """part id -> what only the mock backend may know (ground truth, a stable key, the mean
+    colour); a real model gets the image and the prompt alone."""
+    gt_parts = (ws.object_record(object_id).get("gt") or {}).get("parts")
+    truth, gt_map = gt_truth_of_parts(ws, object_id, view, parts)
+
+    def hints(pid: int) -> dict[str, Any]:
+        b, g, r = cv2.mean(bgr, mask=(parts == pid).astype(np.uint8))[:3]
+        out: dict[str, Any] = {"key": f"{object_id}/{view['name']}/{pid}", "mean_rgb": [round(c, 1) for c in (r, g, b)]}
+        if pid in truth:
+            out["truth"] = truth[pid]
+            gt_part = _gt_part_for(gt_parts, truth[pid], gt_map, parts, pid)
+            if gt_part:
+                out["truth_shore"], out["truth_scale"] = gt_part.get("shore"), gt_part.get("shore_scale")
+        return out
+    return hints
 
 
 def invalid_kind(result: CallResult, error: str) -> tuple[str, str]:

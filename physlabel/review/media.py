@@ -71,4 +71,4 @@ def panel_image(ws: Workspace, object_id: str, view: str, part: int) -> tuple[by
         raise ItemError(f"{object_id}: view {view} has no part {part}")
     fg = load_mask(ws.object_file(object_id, entry["foreground"])) if entry.get("foreground") else None
     size = int(((ws.read_record("query", object_id) or {}).get("config") or {}).get("panel_size") or 336)
-    return encode(PanelComposer(rgb, parts, foreground=fg, panel=size).compose(int(part)), "jpeg")
+    return encode(PanelComposer.from_rgb(rgb, parts, foreground=fg, panel=size).compose(int(part)), "jpeg")

@@ -3,16 +3,19 @@ a Ray cluster. Both take `work(item) -> Outcome` and return the same StageReport
 stages never know which one ran them."""
 from __future__ import annotations
 
+import collections
 import time
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
+from concurrent.futures import Executor as FutureExecutor, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Iterable, Iterator, Protocol, TypeVar
 
 from tqdm import tqdm
 
 from physlabel.stages.report import Outcome, StageReport, make_tally
 
 Work = Callable[[Any], Outcome]
+T = TypeVar("T")
+R = TypeVar("R")
 
 
 class Executor(Protocol):
@@ -64,3 +67,22 @@ def make_executor(executor: str = "local", *, workers: int = 1, ray_address: str
         return RayExecutor(workers=workers, address=ray_address, cpus_per_worker=cpus_per_worker,
                            gpus_per_worker=gpus_per_worker)
     return LocalExecutor(workers=workers)
+
+
+def map_ordered(pool: FutureExecutor | None, fn: Callable[[T], R], items: Iterable[T], *, ahead: int) -> Iterator[R]:
+    """fn over items on `pool`, results in input order, at most `ahead` items submitted and
+    not yet consumed (memory stays bounded by them); in this thread when pool is None."""
+    if pool is None:
+        yield from map(fn, items)
+        return
+    window: collections.deque = collections.deque()
+    try:
+        for item in items:
+            window.append(pool.submit(fn, item))
+            if len(window) >= ahead:
+                yield window.popleft().result()
+        while window:
+            yield window.popleft().result()
+    finally:  # a consumer that stops early (an error downstream) leaves nothing queued
+        for future in window:
+            future.cancel()

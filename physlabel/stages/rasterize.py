@@ -11,12 +11,15 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import re
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
+import cv2
 import numpy as np
 import pyarrow.parquet as pq
 from tqdm import tqdm
@@ -31,6 +34,7 @@ from physlabel.material_table import MaterialTable
 from physlabel.physics import YOUNGS_MODES, part_physics
 from physlabel.review.corrections import corrections_state
 from physlabel.shards import PROPERTIES, SPLITS, PaletteEntry, make_row, shard_files, shard_name, write_dataset_card, write_shard
+from physlabel.stages.executors import map_ordered
 from physlabel.stages.report import FAILED, ITEM, SKIPPED, WAITING, Outcome, StageReport
 from physlabel.stages.runner import run_item
 from physlabel.workspace import Workspace
@@ -84,23 +88,37 @@ class PhysicsCache:
 def paint_view(fg: np.ndarray, parts: np.ndarray, labels: dict[int, PartLabel],
                physics: PhysicsCache) -> tuple[np.ndarray, list[PaletteEntry]]:
     """Palette index map and palette for one view. Unlabelled parts get NaN entries."""
-    ids = np.unique(parts[fg & (parts > 0)])
+    small = parts.min(initial=0) >= 0 and parts.max(initial=0) < 256
+    parts_u8 = parts.astype(np.uint8) if small else None
     palette = [PaletteEntry()]  # 0 = background
-    lut = np.zeros(int(parts.max(initial=0)) + 1, dtype=np.int32)
-    for pid in ids.tolist():
+    lut = np.zeros(256 if small else int(parts.max(initial=0)) + 1, dtype=np.int32)
+    for pid in _parts_in(fg, parts, parts_u8):
         label = labels.get(pid)
         if label is not None and label.material in physics.table.by_name:
             palette.append(physics.entry(label, pid))
         else:
             palette.append(PaletteEntry(part_id=pid))
         lut[pid] = len(palette) - 1
-    index = lut[np.clip(parts, 0, None)]
-    orphans = fg & (parts <= 0)
-    if orphans.any():  # foreground the segmentation left without a part: invalid, not background
+    orphans = fg & (parts <= 0)  # foreground the segmentation left without a part: invalid, not background
+    has_orphans = bool(orphans.any())
+    if has_orphans:
         palette.append(PaletteEntry())
+    if small and len(palette) <= 256:  # the common case: one table lookup (cv2.LUT) per pixel
+        index = cv2.LUT(parts_u8, lut.astype(np.uint8))
+    else:
+        index = lut[np.clip(parts, 0, None)]
+    if has_orphans:
         index[orphans] = len(palette) - 1
     index[~fg] = 0
     return index, palette
+
+
+def _parts_in(fg: np.ndarray, parts: np.ndarray, parts_u8: np.ndarray | None) -> list[int]:
+    """Ids (> 0) of the parts with a pixel in the foreground, ascending."""
+    if parts_u8 is not None:  # a masked histogram: one pass, no copy of the selected pixels
+        hist = cv2.calcHist([parts_u8], [0], np.ascontiguousarray(fg, dtype=np.uint8), [256], [0, 256]).ravel()
+        return [int(i) for i in np.flatnonzero(hist[1:]) + 1]
+    return [int(i) for i in np.unique(parts[fg & (parts > 0)])]
 
 
 def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCache,
@@ -182,15 +200,30 @@ def _shard_is_current(path: Path, fingerprint: str) -> bool:
     return meta.get(FINGERPRINT_KEY.encode(), b"").decode() == fingerprint
 
 
+def default_threads() -> int:
+    """The CPUs this process may use, at most 8 (past that the single Parquet writer limits)."""
+    return max(1, min(8, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+
+
 def rasterize(ws: Workspace, config: RasterizeConfig = RasterizeConfig(), *, force: bool = False,
-              progress: bool = True) -> StageReport:
+              progress: bool = True, threads: int | None = None) -> StageReport:
     """Write all shards of the plan that are missing or stale; returns counts per object.
-    Objects blocked upstream wait; objects without a usable label fail with that reason."""
+    Objects blocked upstream wait; objects without a usable label fail with that reason.
+    `threads` paint and encode objects at once (default: default_threads()); each shard
+    is still one ordered writer, so its bytes do not depend on the count."""
+    threads = default_threads() if threads is None else threads
+    if threads < 1:
+        raise UserError("--threads must be at least 1")
     with ws.lock():  # also removes temporary files a killed run left (never a finished shard)
-        return _rasterize(ws, config, force=force, progress=progress)
+        if threads == 1:
+            return _rasterize(ws, config, force=force, progress=progress, pool=None, ahead=1)
+        # OpenCV's PNG encoder and file reads release the GIL, so threads use several cores
+        with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="rasterize") as pool:
+            return _rasterize(ws, config, force=force, progress=progress, pool=pool, ahead=2 * threads)
 
 
-def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress: bool) -> StageReport:
+def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress: bool,
+               pool: ThreadPoolExecutor | None, ahead: int) -> StageReport:
     start = time.perf_counter()
     report = StageReport(stage="rasterize")
     data_dir = ws.root / "shards" / "data"
@@ -214,7 +247,7 @@ def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress:
                 written = pq.ParquetFile(path).metadata.num_rows
                 bar.update(shard["rows"])
             else:
-                written = write_shard(path, _shard_rows(ws, shard, config, physics, report, bar),
+                written = write_shard(path, _shard_rows(ws, shard, config, physics, report, bar, pool, ahead),
                                       row_group_size=config.row_group_size, color=config.color_column,
                                       extra_metadata={FINGERPRINT_KEY: shard["fingerprint"],
                                                       **shard_metadata(workspace_holdout(ws.info))})
@@ -239,11 +272,14 @@ def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress:
 
 
 def _shard_rows(ws: Workspace, shard: dict[str, Any], config: RasterizeConfig, physics: PhysicsCache,
-                report: StageReport, bar: tqdm) -> Iterator[dict[str, Any]]:
-    for object_id in shard["objects"]:
-        outcome, rows = run_item(ws, "rasterize", object_id,
-                                 lambda: _object_rows(ws, object_id, resolve_source(ws, object_id, config.labels), physics,
-                                                      config.color_column))
+                report: StageReport, bar: tqdm, pool: ThreadPoolExecutor | None, ahead: int) -> Iterator[dict[str, Any]]:
+    def object_rows(object_id: str) -> tuple[Outcome, Any]:
+        return run_item(ws, "rasterize", object_id,
+                        lambda: _object_rows(ws, object_id, resolve_source(ws, object_id, config.labels), physics,
+                                             config.color_column))
+
+    # Objects are painted ahead on the pool and their rows come back in plan order.
+    for outcome, rows in map_ordered(pool, object_rows, shard["objects"], ahead=ahead):
         report.add(outcome)
         if outcome.status != FAILED:  # a failed object is left out of the shard; the others go on
             bar.update(len(rows))

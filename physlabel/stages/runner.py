@@ -5,7 +5,8 @@ consumes, a `config()` dict (everything that can change its result, and nothing 
 cannot: no workers, time-outs or progress) and `process(ws, object_id) -> record` — a
 per-object function that writes its own files (atomically) and returns the record. It
 may define `preflight()` (checked once in the driver before any object, e.g. that a
-server answers) and `summary(ws)` (workspace-wide figures for the report).
+server answers), `summary(ws)` (workspace-wide figures for the report) and `close()`
+(called in the driver when the stage ends, e.g. to stop worker processes it started).
 
 `run_item` runs one item of any stage (ingest, the per-object stages, rasterize): it
 calls the work, classifies a failure (bad input, outside service, bug), records it and
@@ -128,7 +129,11 @@ def run_stage(ws: Workspace, stage: Stage, *, object_ids: Iterable[str] | None =
         work = ObjectWork.for_stage(ws, stage, force)
         runner = make_executor(executor, workers=workers, ray_address=ray_address, cpus_per_worker=cpus_per_worker,
                                gpus_per_worker=gpus_per_worker)
-        report = runner.map(stage.name, ids, work, threads=getattr(stage, "object_threads", 1), progress=progress)
+        try:
+            report = runner.map(stage.name, ids, work, threads=getattr(stage, "object_threads", 1), progress=progress)
+        finally:
+            if hasattr(stage, "close"):
+                stage.close()  # e.g. the query stage's panel worker processes
         # A stage may add workspace-wide figures (e.g. the query stage: calls, latency, tokens).
         extra = stage.summary(ws) if hasattr(stage, "summary") else {}
         ws.write_report(stage.name, {**report.as_dict(), **extra, "config": work.config,

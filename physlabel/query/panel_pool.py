@@ -1,0 +1,44 @@
+"""Worker processes that build query panels, so one process can keep a fast server busy.
+
+Reading a view, composing and encoding its panels is CPU work the GIL serialises; with
+`--panel-workers N` it runs in N processes while the calling process keeps the requests in
+flight (docs/scale.md). One pool per process, made on first use and reused by every
+object thread; the stage runner closes it when the stage ends.
+"""
+from __future__ import annotations
+
+import atexit
+import multiprocessing
+import os
+import threading
+from concurrent.futures import ProcessPoolExecutor
+
+_POOLS: dict[int, ProcessPoolExecutor] = {}
+_LOCK = threading.Lock()
+
+
+def usable_cpus() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def panel_pool(workers: int) -> ProcessPoolExecutor | None:
+    """The process pool of `workers` panel builders, or None (build in the caller) for 0."""
+    if workers <= 0:
+        return None
+    with _LOCK:
+        pool = _POOLS.get(workers)
+        if pool is None:
+            # spawn, not fork: the caller already runs threads (HTTP pool, object threads)
+            pool = _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+        return pool
+
+
+def close_panel_pools() -> None:
+    with _LOCK:
+        pools = list(_POOLS.values())
+        _POOLS.clear()
+    for pool in pools:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+atexit.register(close_panel_pools)

@@ -1,0 +1,125 @@
+"""The three-panel image: the spliced JPEG is the encoder's own file, and reusing one
+composer across a view's parts gives the same images as a fresh one per part."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from physlabel.query.jpeg_rows import encode_rows, splice, split_rows
+from physlabel.query.panels import PanelComposer
+
+
+def _view(seed: int = 0, size: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """A textured BGR view with five overlapping rectangular parts (ids 1..5)."""
+    rng = np.random.default_rng(seed)
+    parts = np.zeros((size, size), np.int32)
+    for pid in range(1, 6):
+        y, x = rng.integers(0, size - 60, 2)
+        h, w = rng.integers(10, 60, 2)
+        parts[y:y + h, x:x + w] = pid
+    colours = rng.integers(30, 230, (6, 3))
+    colours[0] = 250
+    bgr = (colours[parts] + rng.normal(0, 12, (size, size, 3))).clip(0, 255).astype(np.uint8)
+    return bgr, parts
+
+
+@pytest.mark.parametrize("panel", [64, 96])
+def test_spliced_jpeg_is_the_encoders_file_for_the_whole_canvas(panel):
+    bgr, parts = _view()
+    composer = PanelComposer(bgr, parts, panel=panel)
+    for pid in (1, 3, 5):
+        data, mime = composer.encoded(pid, "jpeg")
+        canvas = cv2.cvtColor(composer.compose(pid), cv2.COLOR_RGB2BGR)
+        ok, whole = cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 90,
+                                                  cv2.IMWRITE_JPEG_RST_INTERVAL, panel // 16])
+        assert mime == "image/jpeg" and ok
+        assert data == whole.tobytes()
+        decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        assert decoded.shape == (panel, 3 * panel, 3)
+
+
+def test_panel_sizes_off_the_mcu_grid_and_png_encode_the_canvas():
+    bgr, parts = _view(1)
+    composer = PanelComposer(bgr, parts, panel=70)  # not a multiple of 16: no splicing
+    data, _ = composer.encoded(2, "jpeg")
+    decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    assert decoded.shape == (70, 210, 3)
+    png, mime = composer.encoded(2, "png")
+    assert mime == "image/png"
+    lossless = cv2.cvtColor(cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    assert (lossless == composer.compose(2)).all()
+
+
+def test_one_composer_for_all_parts_equals_a_fresh_one_per_part():
+    bgr, parts = _view(2)
+    shared = PanelComposer(bgr, parts, panel=80)
+    order = [4, 1, 5, 2, 3, 1]  # revisiting a part after others, so a stale highlight would show
+    for pid in order:
+        assert (shared.compose(pid) == PanelComposer(bgr, parts, panel=80).compose(pid)).all()
+
+
+def test_splice_refuses_progressive_and_misaligned_input():
+    bgr, _ = _view(3, size=64)
+    with pytest.raises(ValueError):
+        encode_rows(np.ascontiguousarray(bgr[:, :60]), 30, 90)  # 30 px runs are not whole MCUs
+    ok, progressive = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+    with pytest.raises(ValueError):
+        split_rows(progressive.tobytes())
+
+
+def test_splice_of_two_images_decodes_to_both_side_by_side():
+    left, _ = _view(4, size=64)
+    right, _ = _view(5, size=64)
+    with pytest.raises(ValueError):  # one restart interval per scan: the runs must match
+        splice([encode_rows(left, 64, 95), encode_rows(right, 32, 95)], [1, 2])
+    joined = splice([encode_rows(left, 32, 95), encode_rows(right, 32, 95)], [2, 2])
+    decoded = cv2.imdecode(np.frombuffer(joined, np.uint8), cv2.IMREAD_COLOR).astype(int)
+    assert decoded.shape == (64, 128, 3)
+    # each half decodes as its own JPEG would (up to chroma smoothing across the seam)
+    for half, image in ((decoded[:, :64], left), (decoded[:, 64:], right)):
+        ok, alone = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        alone = cv2.imdecode(alone, cv2.IMREAD_COLOR).astype(int)
+        assert np.abs(half - alone).mean() < 1.0 < np.abs(half - (right if image is left else left)).mean()
+
+
+def _answers_without_timing(ws):
+    return {o: [{k: v for k, v in a.items() if k != "latency_s"} for a in r["answers"]] for o, r in ws.iter_records("query")}
+
+
+def test_panels_built_in_worker_processes_give_the_same_records(tmp_path):
+    import factories as f
+    from physlabel.ingest import ingest
+    from physlabel.query.stage import QueryStage
+    from physlabel.stages.runner import run_stage
+    from physlabel.vlm.fake_server import FakeVLMServer
+    from physlabel.workspace import Workspace
+
+    for i in range(3):
+        f.folder_object(tmp_path / "src", f"obj{i:02d}", views=3)
+    records = {}
+    with FakeVLMServer() as server:
+        for workers in (0, 2):
+            ingest(tmp_path / "src", tmp_path / f"ws{workers}", progress=False)
+            ws = Workspace.open(tmp_path / f"ws{workers}")
+            for o in ws.object_ids():
+                f.segment_record(ws, o)
+            stage = QueryStage(backend="http", panel_workers=workers,
+                               backend_options={"url": server.url, "model": "m", "concurrency": 4})
+            report = run_stage(ws, stage, progress=False)
+            assert report.counts["done"] == 3
+            records[workers] = _answers_without_timing(ws)
+        images = [r["messages"][0]["content"][1]["image_url"]["url"] for r in server.requests]
+    assert records[0] == records[2]
+    half = len(images) // 2  # the factory's objects look alike: identical panels are asked once
+    assert half and sorted(images[:half]) == sorted(images[half:])  # the same bytes, whichever process built them
+
+
+def test_panel_workers_need_one_local_process(cli_run, tmp_path):
+    import factories as f
+    from physlabel.ingest import ingest
+
+    f.folder_object(tmp_path / "src", "obj00", views=1)
+    ingest(tmp_path / "src", tmp_path / "ws", progress=False)
+    result = cli_run("query", tmp_path / "ws", "--panel-workers", "2", "--workers", "2", ok=False)
+    assert result.exit_code == 2 and "--panel-workers applies to one local process" in result.output
