@@ -2,6 +2,8 @@
 composer across a view's parts gives the same images as a fresh one per part."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -123,3 +125,31 @@ def test_panel_workers_need_one_local_process(cli_run, tmp_path):
     ingest(tmp_path / "src", tmp_path / "ws", progress=False)
     result = cli_run("query", tmp_path / "ws", "--panel-workers", "2", "--workers", "2", ok=False)
     assert result.exit_code == 2 and "--panel-workers applies to one local process" in result.output
+
+
+def test_panel_workers_exit_when_their_process_is_killed(tmp_path):
+    """A killed query run (SIGKILL: no clean-up runs) leaves no panel worker behind."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = ("import os, sys\nfrom physlabel.query.panel_pool import panel_pool\n"
+            "print(panel_pool(1).submit(os.getpid).result(), flush=True)\nsys.stdin.read()\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    worker = int(parent.stdout.readline())
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    for _ in range(600):  # the worker polls for its parent every second; this only bounds a hang
+        if not Path(f"/proc/{worker}").exists() or "zombie" in _state(worker):
+            break
+        time.sleep(0.2)
+    assert not Path(f"/proc/{worker}").exists() or "zombie" in _state(worker)
+
+
+def _state(pid: int) -> str:
+    try:
+        return next(line for line in Path(f"/proc/{pid}/status").read_text().splitlines() if line.startswith("State"))
+    except (OSError, StopIteration):
+        return "zombie"

@@ -11,6 +11,7 @@ import atexit
 import multiprocessing
 import os
 import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 
 _POOLS: dict[int, ProcessPoolExecutor] = {}
@@ -29,8 +30,20 @@ def panel_pool(workers: int) -> ProcessPoolExecutor | None:
         pool = _POOLS.get(workers)
         if pool is None:
             # spawn, not fork: the caller already runs threads (HTTP pool, object threads)
-            pool = _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+            pool = _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                                         initializer=_exit_with_parent, initargs=(os.getpid(),))
         return pool
+
+
+def _exit_with_parent(parent: int) -> None:
+    """In each worker: exit when the process that started it is gone (killed, say), instead
+    of waiting forever on a queue nobody writes to."""
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def close_panel_pools() -> None:
