@@ -14,6 +14,7 @@ can: `ORDERED` pairs of consecutive integer fields (shore_min <= shore_max).
 """
 from __future__ import annotations
 
+import functools
 import json
 from typing import Any, Callable, Union
 
@@ -131,6 +132,23 @@ def _render(schema: dict[str, Any], *, alt: Callable[[list[str]], str], lit: Cal
     return walk(schema)
 
 
+def _per_schema(build: Callable[[dict[str, Any]], Any]) -> Callable[[dict[str, Any]], Any]:
+    """Memoised by the schema's canonical JSON: building a regex or grammar takes
+    milliseconds, and every request of a stage carries the same schema."""
+    built: dict[str, Any] = {}
+
+    @functools.wraps(build)
+    def cached(schema: dict[str, Any]) -> Any:
+        key = json.dumps(schema, sort_keys=True)
+        if key not in built:
+            if len(built) >= 256:  # a bound, for a process that sees many vocabularies
+                built.clear()
+            built[key] = build(schema)
+        return built[key]
+    return cached
+
+
+@_per_schema
 def compact_regex(schema: dict[str, Any]) -> str:
     """A regular expression that matches exactly the compact JSON answers of `schema`."""
     n = CONFIDENCE_DECIMALS
@@ -140,6 +158,7 @@ def compact_regex(schema: dict[str, Any]) -> str:
         array=lambda item, most: "\\[" + (f"({item}(,{item}){{0,{most - 1}}})?" if most > 0 else "") + "\\]")
 
 
+@_per_schema
 def gbnf(schema: dict[str, Any]) -> str:
     """A llama.cpp GBNF grammar (one rule, `root`) for the compact JSON answers of `schema`.
     The array length is bounded by max_tokens, not the grammar (older parsers lack {m,n})."""
@@ -171,6 +190,7 @@ def max_answer_chars(schema: dict[str, Any]) -> int:
     raise ValueError(f"cannot constrain schema type {kind!r}")
 
 
+@_per_schema
 def token_budget(schema: dict[str, Any]) -> int:
     """max_tokens for an answer of `schema`: a token is at least one character of the
     compact form, plus room for the end-of-turn token(s)."""
