@@ -14,7 +14,7 @@ each part is one call (the figures say so: calls = parts).
    process, answering every request after --delay s) with N requests in flight. Offered
    = N / delay parts/s (the ideal); achieved = calls / wall seconds; efficiency = their
    ratio. The client uses `--panel-workers` as the command's default does (the CPUs
-   available). CPU use of the client (all its processes) and of the server is reported,
+   available), started before the clock (a long run starts them once). CPU use of the client (all its processes) and of the server is reported,
    so the point where this machine's cores saturate shows.
 """
 from __future__ import annotations
@@ -83,18 +83,27 @@ def _process_cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _warm_worker(_: int) -> None:
+    """In a panel worker: import the stage, and stay busy a moment so each worker gets one."""
+    import physlabel.query.stage  # noqa: F401
+
+    time.sleep(0.5)
+
+
 def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) -> dict:
-    from physlabel.query.panel_pool import usable_cpus
-    from physlabel.query.stage import QueryStage
+    from physlabel.query.panel_pool import panel_pool, usable_cpus
     from physlabel.stages.runner import run_stage
 
     ws = fresh_workspace(template, dest)
+    workers = usable_cpus()
+    pool = panel_pool(workers)  # started and imported before the clock: a long run pays this once
+    list(pool.map(_warm_worker, range(workers)))
     # The server runs in its own process, as a real one would; its CPU is counted apart.
     server = subprocess.Popen([sys.executable, "-m", "physlabel.vlm.fake_server", "--delay", str(delay),
                                "--model", "bench"], stdout=subprocess.PIPE, text=True)
     try:
         url = server.stdout.readline().strip()
-        stage = _real_path_stage()(backend="http", panel_workers=usable_cpus(),
+        stage = _real_path_stage()(backend="http", panel_workers=workers,
                                    backend_options={"url": url, "model": "bench", "concurrency": in_flight})
         server_cpu0 = _process_cpu_s(server.pid)
         self0, kids0 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)

@@ -32,6 +32,8 @@ BENCHMARKS = {
     "synth": ("bench_synth.py", ["--objects", "24", "96"], ["--objects", "6", "24"]),
     "segment": ("bench_segment.py", ["--size", "512", "--views", "16", "--quality", "--seeds", "0", "7", "3"],
                 ["--size", "512", "--views", "4"]),
+    "refine": ("bench_refine.py", ["--seeds", "0", "7", "3", "--photo-objects", "12"],
+               ["--seeds", "0", "--corpora", "clean"]),
     "query": ("bench_query.py", ["--objects", "96"], ["--objects", "24", "--in-flight", "16", "64"]),
     "rasterize": ("bench_rasterize.py", ["--views", "400", "1600"], ["--views", "100", "400"]),
     "pipeline": ("bench_pipeline.py", ["--objects", "48"], ["--objects", "8"]),
@@ -62,6 +64,24 @@ def rows(name: str, f) -> list[tuple[str, str, str, str]]:
             if key.startswith("photo"):
                 out.append((f"foreground IoU (estimated), {key}", f"{q['foreground_iou']:.4f}", ">= 0.90",
                             check(q["foreground_iou"] >= 0.90)))
+        return out
+    if name == "refine":
+        out = []
+        for key, modes in f.items():  # "clean seed 0": {"correlation 0.0": {...}, "correlation 0.5": {...}}
+            clean = key.startswith("clean")
+            first = next(iter(modes.values()))
+            out.append((f"correspondence pair precision / recall, {key}",
+                        f"{first['pair_precision']:.3f} / {first['pair_recall']:.3f}",
+                        ">= 0.90 / >= 0.70" if clean else "reported",
+                        check(first["pair_precision"] >= 0.9 and first["pair_recall"] >= 0.7) if clean else ""))
+            for mode, r in modes.items():
+                independent = mode.endswith(" 0.0")
+                target = clean and independent
+                out.append((f"vote-only material accuracy from mock noise 0.3 ({mode}), {key}; raw answers",
+                            f"{r['vote']:.3f}; {r['raw']:.3f}", ">= 0.95" if target else "reported",
+                            check(r["vote"] >= 0.95) if target else ""))
+            out.append((f"with the mock composite, which reads ground truth (an oracle), {key}",
+                        f"{first['composite_oracle']:.3f}", "reported", ""))
         return out
     if name == "query":
         runs = {r["in_flight"]: r for r in f["runs"]}

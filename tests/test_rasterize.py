@@ -159,3 +159,16 @@ def test_outputs_are_readable_by_others(tmp_path):
     os.umask(umask)
     for path in [*shard_files(ws.root / "shards" / "data"), ws.root / "objects" / "obj00" / "object.json"]:
         assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask, path
+
+
+def test_shards_are_the_same_bytes_whatever_the_thread_count(tmp_path):
+    ws = _workspace(tmp_path, n=9, views=2)
+    for o in ws.object_ids()[:-1]:
+        f.label_records(ws, o, {1: "wood", 2: None})
+    f.segment_record(ws, ws.object_ids()[-1])  # not queried yet: left out, the others go on
+    files = {}
+    for threads in (1, 3):
+        report = rasterize(ws, RasterizeConfig(shard_size=4), force=True, progress=False, threads=threads)
+        assert report.counts["done"] == 8
+        files[threads] = {p.name: p.read_bytes() for p in shard_files(ws.root / "shards" / "data")}
+    assert files[1] == files[3] and len(files[1]) >= 2
