@@ -1,3 +1,4 @@
+import base64
 import json
 
 import numpy as np
@@ -144,16 +145,17 @@ def test_dialect_payloads(tmp_path, dialect):
     ws = _ws(tmp_path, n=1, views=1)
     with FakeVLMServer() as server:
         opts = {"url": server.url + "/v1", "model": "m", "dialect": dialect}
-        run_stage(ws, QueryStage(backend="http", backend_options=opts), progress=False)
+        run_stage(ws, QueryStage(backend="http", backend_options=opts, save_panels=True), progress=False)
         body = server.requests[0]
     assert all(a["status"] == "accepted" for a in _answers(ws)["obj00"])
+    saved = {base64.b64encode(p.read_bytes()).decode() for p in (ws.root / "objects" / "obj00" / "query").glob("*.jpg")}
     if dialect == "ollama":
         assert body["format"]["properties"]["material"]["enum"] == ws.materials.names
-        assert isinstance(body["messages"][0]["images"][0], str) and body["options"]["temperature"] == 0
+        assert body["messages"][0]["images"][0] in saved and body["options"]["temperature"] == 0
         return
     assert body["temperature"] == 0
     image = body["messages"][0]["content"][1]["image_url"]["url"]
-    assert image.startswith("data:image/jpeg;base64,")
+    assert image.startswith("data:image/jpeg;base64,") and image.split(",", 1)[1] in saved  # the panel, intact
     # the compact-answer constraints themselves: test_answer_constraints.py
     if dialect in ("llama-cpp-python", "llamacpp"):
         assert body["grammar"].startswith("root ::= ") and "response_format" not in body

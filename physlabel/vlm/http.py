@@ -23,6 +23,7 @@ import random
 import re
 import threading
 import time
+import uuid
 from typing import Any
 
 import json
@@ -101,6 +102,7 @@ class HttpBackend:
         self._http_lock = threading.Lock()
         self._refusals = 0  # consecutive calls that ended refused (no server listening)
         self._vllm_legacy: bool | None = None  # vLLM before 0.10.2 knows guided_regex only
+        self._image_token = f"@physlabel-image-{uuid.uuid4().hex}-"  # stands for an image in the JSON body
 
     def params(self) -> dict[str, Any]:
         return {"dialect": self.dialect, "temperature": self.temperature, "max_tokens": self.max_tokens}
@@ -222,8 +224,16 @@ class HttpBackend:
             self._vllm_legacy = legacy
         return self._vllm_legacy
 
-    def _endpoint_and_payload(self, req: VLMRequest) -> tuple[str, dict[str, Any]]:
-        images = [base64.b64encode(img).decode("ascii") for img in req.images]
+    def _endpoint_and_body(self, req: VLMRequest) -> tuple[str, bytes]:
+        """The URL and the JSON body. The images go in after encoding the rest: base64 needs
+        no JSON escaping, and scanning it cost json.dumps 0.25 ms a panel."""
+        url, payload = self._endpoint_and_payload(req, [f"{self._image_token}{i}@" for i in range(len(req.images))])
+        text = json.dumps(payload)
+        for i, image in enumerate(req.images):
+            text = text.replace(f"{self._image_token}{i}@", base64.b64encode(image).decode("ascii"), 1)
+        return url, text.encode()
+
+    def _endpoint_and_payload(self, req: VLMRequest, images: list[str]) -> tuple[str, dict[str, Any]]:
         budget = self._budget(req.schema)
         if self.dialect == "ollama":  # Ollama takes a JSON schema and nothing finer
             messages = [{"role": role, "content": text, **({"images": images} if with_images else {})}
@@ -257,8 +267,7 @@ class HttpBackend:
 
     # --- the call with retries ------------------------------------------------------------
     def complete(self, request: VLMRequest) -> Completion:
-        url, payload = self._endpoint_and_payload(request)
-        body = json.dumps(payload).encode()
+        url, body = self._endpoint_and_body(request)
         start = time.perf_counter()
         last_kind, last_msg = "connection", ""
         for attempt in range(1, self.max_retries + 2):
