@@ -32,12 +32,13 @@ class FakeVLMServer:
     def __init__(self, *, answer_fn: Callable[[dict[str, Any]], str] = default_answer, delay_s: float = 0.0,
                  faults: Callable[[int], str | None] | None = None, slow_s: float = 0.5, hang_s: float = 3.0,
                  retry_after: str = "1", log_path: str | None = None, models: tuple[str, ...] = ("m",),
-                 version: str | None = None):
+                 version: str | None = None, keep_requests: bool = True):
         self.models = models  # what GET /v1/models and /api/tags list (the client's preflight)
         self.version = version  # what GET /version answers (vLLM's; None: 404 like other servers)
         self.answer_fn, self.delay_s, self.faults = answer_fn, delay_s, faults or (lambda i: None)
         self.slow_s, self.hang_s, self.retry_after = slow_s, hang_s, retry_after
-        self.requests: list[dict[str, Any]] = []
+        self.requests: list[dict[str, Any]] = []  # bodies and headers, for tests (not kept when keep_requests is off)
+        self.keep_requests = keep_requests
         self.log_path = log_path
         self.headers: list[dict[str, str]] = []
         self._count = 0
@@ -83,8 +84,9 @@ class FakeVLMServer:
                 with server._lock:
                     index = server._count
                     server._count += 1
-                    server.requests.append(body)
-                    server.headers.append(dict(self.headers))
+                    if server.keep_requests:
+                        server.requests.append(body)
+                        server.headers.append(dict(self.headers))
                 fault = server.faults(index)
                 if server.delay_s:
                     time.sleep(server.delay_s)
@@ -159,7 +161,8 @@ def main() -> None:
     ap.add_argument("--log", default=None, help="append a hash of every request body to this file")
     ap.add_argument("--model", action="append", default=None, help="a model name it serves (repeatable; default m)")
     args = ap.parse_args()
-    server = FakeVLMServer(delay_s=args.delay, log_path=args.log, models=tuple(args.model or ["m"]))
+    # a long benchmark would hold every request body otherwise
+    server = FakeVLMServer(delay_s=args.delay, log_path=args.log, models=tuple(args.model or ["m"]), keep_requests=False)
     print(server.url, flush=True)
     server._httpd.serve_forever()
 
