@@ -127,14 +127,15 @@ def load_mask(path: str | Path, size: tuple[int, int] | None = None, threshold: 
     return img > threshold
 
 
-def read_label_png(path: str | Path, *, data: bytes | None = None) -> np.ndarray:
-    """An integer id map (uint8/uint16 PNG) as int32."""
+def read_label_png(path: str | Path, *, data: bytes | None = None, stored_dtype: bool = False) -> np.ndarray:
+    """An integer id map (uint8/uint16 PNG) as int32, or as stored (`stored_dtype`: for
+    callers that only compare and look up ids, a quarter of the bytes)."""
     img = _imread(Path(path), data, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ItemError(f"id map {Path(path).name} is missing or unreadable")
     if img.ndim == 3:
         raise ItemError(f"id map {Path(path).name} must be single-channel")
-    return img.astype(np.int32)
+    return img if stored_dtype else img.astype(np.int32)
 
 
 # Id maps are piecewise constant: run-length deflate on unfiltered rows is 4x faster to

@@ -31,13 +31,22 @@ def panel_pool(workers: int) -> ProcessPoolExecutor | None:
         if pool is None:
             # spawn, not fork: the caller already runs threads (HTTP pool, object threads)
             pool = _POOLS[workers] = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                                         initializer=_exit_with_parent, initargs=(os.getpid(),))
+                                                         initializer=_start_worker, initargs=(os.getpid(),))
         return pool
 
 
+def _start_worker(parent: int) -> None:
+    """In each worker: one OpenCV thread (the processes are the parallelism; OpenCV's own
+    pool in every worker only added contention), and exit with the parent."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    _exit_with_parent(parent)
+
+
 def _exit_with_parent(parent: int) -> None:
-    """In each worker: exit when the process that started it is gone (killed, say), instead
-    of waiting forever on a queue nobody writes to."""
+    """Exit when the process that started this one is gone (killed, say), instead of
+    waiting forever on a queue nobody writes to."""
     def watch() -> None:
         while os.getppid() == parent:
             time.sleep(1.0)

@@ -56,7 +56,8 @@ class PanelComposer:
                  panel: int = 336, margin: float = 0.15):
         self.bgr, self.panel, self.margin = bgr, panel, margin
         # uint8 ids where they fit: the per-part comparisons read a quarter of the bytes
-        self.parts = parts.astype(np.uint8) if 0 <= parts.min(initial=0) and parts.max(initial=0) < 256 else parts
+        small = parts.dtype == np.uint8 or 0 <= parts.min(initial=0) and parts.max(initial=0) < 256
+        self.parts = parts.astype(np.uint8, copy=False) if small else parts
         obj = foreground if foreground is not None else parts > 0
         self.obj_square = _square(_bbox(obj | (parts > 0)), parts.shape, 0.05)
         self.whole = _crop(bgr, self.obj_square, panel)

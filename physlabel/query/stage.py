@@ -206,7 +206,7 @@ def view_panels(job: PanelJob) -> tuple[list[tuple[dict[str, Any], bytes, str, d
     ws, object_id, view, seg = Workspace(Path(job.root)), job.object_id, job.view, job.segment
     try:
         bgr = read_bgr(ws.object_file(object_id, view["image"]))
-        parts = read_label_png(ws.object_file(object_id, seg["parts"]))
+        parts = read_label_png(ws.object_file(object_id, seg["parts"]), stored_dtype=True)
         fg = load_mask(ws.object_file(object_id, seg["foreground"])) if seg.get("foreground") else None
     except (ItemError, OSError) as exc:
         return [], {"view": view["name"], "reason": str(exc)}
