@@ -18,23 +18,29 @@ def _iou(a, b):
     return (a & b).sum() / max((a | b).sum(), 1)
 
 
-def _scene(size=96):
-    """Scene depth of a camera 30 deg above a floor: the object (a box at the origin), an
-    occluder in front of its lower half, another box standing apart behind it, a wall."""
-    f_px = (size / 2) / np.tan(np.radians(20))
+def _cast_scene(shapes, eye, target, half_fov_deg, size):
+    """Scene depth (a floor at z = 0, a wall at x = -3 around the shapes) and part ids as
+    the camera at `eye` looking at `target` sees them, and its K."""
+    f_px = (size / 2) / np.tan(np.radians(half_fov_deg))
     c = (size - 1) / 2
-    eye = np.array([2.2, 0.0, 1.3])
-    cam = Camera(np.array([[f_px, 0, c], [0, f_px, c], [0, 0, 1.0]]), look_at(eye, np.array([0, 0, 0.3])), size, size)
-    shapes = [(1, Solid(Box((0, 0, 0.35), (0.25, 0.25, 0.35)))),
-              (2, Solid(Box((0.75, 0.05, 0.1), (0.08, 0.12, 0.1)))),  # occluder, between camera and object
-              (3, Solid(Box((-1.2, 0.6, 0.3), (0.2, 0.2, 0.3))))]  # another object, apart and behind
+    eye = np.asarray(eye, float)
+    cam = Camera(np.array([[f_px, 0, c], [0, f_px, c], [0, 0, 1.0]]), look_at(eye, np.asarray(target, float)), size, size)
     dirs = pixel_rays(cam)
     depth, part, _, _ = cast(shapes, cam, dirs)
     with np.errstate(divide="ignore"):
         t_floor = np.where(dirs[:, 2] < 0, -eye[2] / dirs[:, 2], np.inf)
-        t_wall = np.where(dirs[:, 0] < 0, (-3.0 - eye[0]) / dirs[:, 0], np.inf)  # a wall at x = -3
+        t_wall = np.where(dirs[:, 0] < 0, (-3.0 - eye[0]) / dirs[:, 0], np.inf)
     depth = np.where(part > 0, depth, np.minimum(t_floor, t_wall))
     return depth.reshape(size, size).astype(np.float32), part.reshape(size, size), cam.K
+
+
+def _scene(size=96):
+    """Scene depth of a camera 30 deg above a floor: the object (a box at the origin), an
+    occluder in front of its lower half, another box standing apart behind it, a wall."""
+    shapes = [(1, Solid(Box((0, 0, 0.35), (0.25, 0.25, 0.35)))),
+              (2, Solid(Box((0.75, 0.05, 0.1), (0.08, 0.12, 0.1)))),  # occluder, between camera and object
+              (3, Solid(Box((-1.2, 0.6, 0.3), (0.2, 0.2, 0.3))))]  # another object, apart and behind
+    return _cast_scene(shapes, (2.2, 0.0, 1.3), (0, 0, 0.3), 20, size)
 
 
 def test_scene_depth_keeps_the_object_without_occluder_floor_or_other_objects():
@@ -95,3 +101,24 @@ def test_empty_estimate_says_how_to_give_a_mask(tmp_path):
         SegmentStage().process(ws, "obj")
     assert "alpha channel" in str(err.value) and "masks/" in str(err.value)
     assert "alpha channel" in MASK_HINT
+
+
+def _floor_lamp(size=128):
+    """Scene depth of a floor lamp seen from above: a base on the floor, a thin stem, and a
+    shade that is nearer the camera than (nearly) all of the base and stem, off the floor."""
+    shapes = [(1, Solid(Box((0, 0, 0.02), (0.18, 0.18, 0.02)))),  # base
+              (2, Solid(Box((0, 0, 0.6), (0.025, 0.025, 0.58)))),  # stem
+              (3, Solid(Box((0, 0, 1.25), (0.22, 0.22, 0.12))))]  # shade
+    return _cast_scene(shapes, (2.4, 0.0, 2.2), (0, 0, 0.6), 25, size)
+
+
+def test_scene_depth_keeps_a_part_in_front_that_does_not_stand_on_the_floor():
+    """Only what stands on the floor itself can be an occluder: the lamp's shade, in front of
+    its stem and base but floating, is part of the lamp (it was dropped: IoU 0.69)."""
+    depth, part, K = _floor_lamp()
+    assert np.percentile(depth[part == 3], 98) < np.percentile(depth[(part == 1) | (part == 2)], 2)
+    rgb = np.random.default_rng(0).integers(60, 200, depth.shape + (3,), dtype=np.uint8)
+    fg = estimate_foreground(rgb, depth, K)
+    assert (fg & (part == 1)).sum() > 0.9 * (part == 1).sum()
+    assert (fg & (part == 3)).sum() > 0.9 * (part == 3).sum()
+    assert _iou(fg, part > 0) > 0.85

@@ -485,3 +485,24 @@ def test_two_small_regions_choosing_each_other_merge():
     graph.merge_all(threshold=-1.0)
     rep = graph.absorb_small(min_pixels=20)
     assert rep[2] == rep[3] != rep[1]
+
+
+def test_fragments_join_only_a_neighbour_that_costs_little():
+    """The fragment pass (fragment_area, fragment_cost): a piece below the area joins its
+    cheapest neighbour only when that merge costs at most the cap; a small part of another
+    colour stays."""
+    from physlabel.segment.classical import ClassicalConfig, _Graph
+
+    labels = np.ones((20, 20), np.int32)
+    labels[5:9, 5:9] = 2  # a 16 px piece of slightly other red: a highlight's fragment
+    labels[12:16, 12:16] = 3  # a 16 px green part
+    lab = np.zeros((20, 20, 3), np.float32)
+    lab[labels == 1] = (10.0, 60.0, 40.0)
+    lab[labels == 2] = (10.0, 52.0, 34.0)
+    lab[labels == 3] = (10.0, -50.0, 30.0)
+    cfg = ClassicalConfig()
+    graph = _Graph(labels, lab, np.zeros((20, 20), np.float32), None, cfg)
+    graph.merge_all(threshold=-1.0)
+    rep = graph.absorb_small(min_pixels=20, max_cost=3 * 10.0)
+    assert rep[2] == rep[1] != rep[3]
+    assert cfg.fragment_area > 0 and cfg.fragment_cost * cfg.threshold < 100  # the pass is on by default

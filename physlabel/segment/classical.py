@@ -21,8 +21,11 @@
    texture has its own frame, so same-finish parts usually differ in grain direction.
 5. Greedy merging of the cheapest pair until the cheapest costs more than the threshold;
    boundary sums are additive, so merged regions keep exact statistics. Fragments still
-   below a minimum area join their cheapest neighbour; then regions that do not touch but
-   look alike and have alike shapes (four legs) are grouped into one part.
+   below a minimum area join their cheapest neighbour; so do regions below a larger area
+   (fragment_area) whose cheapest neighbour costs at most fragment_cost x the threshold
+   (the pieces highlights, shadows and shading bands cut off a part in photos, while a
+   small part of its own colour or behind a crease stays); then regions that do not touch
+   but look alike and have alike shapes (four legs) are grouped into one part.
 The raw labels then go through the shared post-processing (postprocess.py).
 """
 from __future__ import annotations
@@ -58,6 +61,12 @@ class ClassicalConfig:
     # regions below this fraction of the foreground (and 4 px) after merging join their
     # cheapest neighbour: a fragment belongs to what it looks like; 0 disables
     absorb_area: float = 0.001
+    # then regions below fragment_area of the foreground join their cheapest neighbour when
+    # that costs at most fragment_cost x the threshold: the pieces that highlights, shadows,
+    # shading bands along the silhouette and texture cut off a part in photos (docs/segment.md:
+    # about 30 % fewer parts at the same best-match IoU); 0 disables
+    fragment_area: float = 0.02
+    fragment_cost: float = 1.7
     work_side: int = 256  # views are segmented at most this many pixels a side
     # without depth (colour and texture only) the stronger colour terms of the earlier,
     # colour-only segmenter do better (synth corpus: 0.58 vs 0.53 mean best-match IoU)
@@ -273,10 +282,10 @@ class _Graph:
         self._final = self.regions()
         return self.rep
 
-    def absorb_small(self, min_pixels: float) -> np.ndarray:
-        """Merge every region smaller than min_pixels into its cheapest neighbour (rounds
-        until none is left): fragments join the region they look most like, not the one
-        they share the longest boundary with."""
+    def absorb_small(self, min_pixels: float, max_cost: float = np.inf) -> np.ndarray:
+        """Merge every region smaller than min_pixels into its cheapest neighbour when that
+        costs at most max_cost (rounds until none is left): fragments join the region they
+        look most like, not the one they share the longest boundary with."""
         for _ in range(50):
             node, u, v, cost = self._final
             area = node[:, 0]
@@ -284,7 +293,9 @@ class _Graph:
             if not small.any() or not len(cost):
                 break
             best = _cheapest_edge(u, v, cost, self.n)
-            src = np.flatnonzero(small & (best >= 0))
+            ok = best >= 0
+            ok[ok] &= cost[best[ok]] <= max_cost
+            src = np.flatnonzero(small & ok)
             if not len(src):
                 break
             e = best[src]
@@ -434,6 +445,8 @@ def segment_classical(rgb: np.ndarray, fg: np.ndarray, depth: np.ndarray | None 
     root = graph.merge_all(cfg.threshold)
     if cfg.absorb_area > 0:
         root = graph.absorb_small(max(cfg.absorb_area * float(fg_s.sum()), 4.0))
+    if cfg.fragment_area > 0:
+        root = graph.absorb_small(cfg.fragment_area * float(fg_s.sum()), cfg.fragment_cost * cfg.threshold)
     scores = graph.scores(root)
     root = graph.group_repeated(sp)
     labels = root[sp].astype(np.int32)

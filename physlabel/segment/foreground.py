@@ -6,7 +6,8 @@
 2. scene depth (an RGB-D view: the floor, walls and other objects have depth too): the
    floor plane is fitted robustly and removed, what is left is cut along depth jumps, and
    the piece that best fills the image centre, with the pieces touching it in 3-D, is
-   the object (other objects on the floor stand apart);
+   the object (other objects on the floor stand apart; a piece in front of it is an
+   occluder when it stands on the floor itself or lies far in front);
 3. a light, near-uniform (possibly graded) backdrop: its colour is fitted per channel as a
    plane a + b x + c y to the image border (robustly, two passes), pixels far from it in
    Lab are object candidates, backdrop-like regions connected to the border are
@@ -23,7 +24,7 @@ import cv2
 import numpy as np
 
 from physlabel.errors import ItemError
-from physlabel.segment.geometry import backproject
+from physlabel.segment.geometry import backproject, intrinsics
 
 MASK_HINT = ("give the object's mask as the image's alpha channel (RGBA) or as masks/<view>.png "
              "beside the images (docs/layouts.md)")
@@ -202,11 +203,17 @@ def depth_foreground(depth: np.ndarray, K=None, seed: int = 0) -> np.ndarray | N
         return None
     # The object's other pieces lie behind depth jumps of its own (an arm in front of a
     # seat, a stem under a shade, a mug's inside): they touch it in the image and are not
-    # in front of all of it, as another object in front of it (an occluder) is; a piece
-    # behind it that stands on the floor itself is another object behind it.
+    # in front of all of it, as another object in front of it (an occluder) is, unless they
+    # do not stand on the floor and end within 70 % of its depth range in front of it (a
+    # floor lamp's shade is nearer than all of its stem and base; an occluder stands on the
+    # floor, the handlebar of a motorcycle is far in front of the shelves behind it); a
+    # piece behind it that stands on the floor itself is another object behind it.
     live = [c for c in range(1, k) if weight[c] > 0]
     zlo = {c: np.percentile(depth[cc == c], (2, 98)) for c in live}
-    low = valid & (height <= 3 * floor_tol)
+    # standing on the floor: pixels within 3 floor tolerances or 2 pixel footprints of it
+    # (at low resolution the contact row of a box on the floor is a pixel high)
+    footprint = depth / min(intrinsics(K, depth.shape)[:2])
+    low = valid & (height <= np.maximum(3 * floor_tol, 2 * footprint))
     grounded = set(np.flatnonzero(np.bincount(cc[low], minlength=k) >= 3).tolist())
     box = np.ones((7, 7), np.uint8)
 
@@ -216,7 +223,8 @@ def depth_foreground(depth: np.ndarray, K=None, seed: int = 0) -> np.ndarray | N
             body = np.isin(cc, list(chosen))
             z0, zmid, z1 = np.percentile(depth[body], (1, 50, 99))
             beside = set(np.unique(cc[(cv2.dilate(body.astype(np.uint8), box) > 0) & ~body]).tolist())
-            add = {c for c in live if c in beside and c not in chosen and zlo[c][1] >= z0
+            add = {c for c in live if c in beside and c not in chosen
+                   and (zlo[c][1] >= z0 or c not in grounded and zlo[c][1] >= z0 - 0.7 * (z1 - z0))
                    and zlo[c][0] <= z1 + 0.3 * (z1 - z0) and not (zlo[c][0] >= zmid and c in grounded)}
             if not add:
                 break
