@@ -9,7 +9,8 @@ each part is one call (the figures say so: calls = parts).
 
 1. CPU per part: the stage in this process (no panel workers) against a backend that
    answers at once (a mock, FixedAnswer): reading the views, composing and encoding the
-   three panels, validation, the cache and the records, as process CPU seconds per part.
+   three panels, validation, the cache and the records, as process CPU seconds per part
+   (one OpenCV thread, as in the panel workers).
 2. Concurrency: against the loopback mock server (physlabel.vlm.fake_server, its own
    process, answering every request after --delay s) with N requests in flight. Offered
    = N / delay parts/s (the ideal); achieved = calls / wall seconds; efficiency = their
@@ -67,6 +68,9 @@ def cpu_per_part(template: Path, dest: Path) -> dict:
     from physlabel.stages.runner import run_stage
     from physlabel.vlm.client import VLMClient
 
+    import cv2
+
+    cv2.setNumThreads(1)  # as in the panel workers: our work, not OpenCV's thread pool
     ws = fresh_workspace(template, dest)
     stage = _real_path_stage()(backend="mock", panel_workers=0)
     stage._client = VLMClient(FixedAnswer(), None, prompt_version=stage.prompt_version)

@@ -6,6 +6,7 @@ place, so a killed run never leaves a partial file that a later run takes for fi
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import stat
@@ -79,29 +80,33 @@ def is_utf8(name: str) -> bool:
     return True
 
 
-def _resolve(path: Path, shown: Any) -> Path:
+def _realpath(path: str | Path, shown: Any) -> str:
+    """`path` with every link resolved (os.path, not pathlib: this runs for every file a
+    stage reads, and pathlib's parsing was most of its cost); a loop of links is refused."""
+    resolved = os.path.realpath(path)
     try:
-        return path.resolve()
-    except (OSError, RuntimeError):  # a loop of links (RuntimeError before Python 3.13)
-        raise ItemError(f"{printable(shown)} is a loop of links") from None
+        os.stat(resolved)  # realpath leaves a loop unresolved; stat names it
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise ItemError(f"{printable(shown)} is a loop of links") from None
+    return resolved
 
 
-def _escapes(root_resolved: Path, resolved: Path) -> bool:
-    return resolved != root_resolved and root_resolved not in resolved.parents
+def _escapes(root_resolved: str, resolved: str) -> bool:
+    return resolved != root_resolved and not resolved.startswith(root_resolved.rstrip(os.sep) + os.sep)
 
 
 def safe_join(root: str | Path, relative: str) -> Path:
     """`root/relative`, refusing anything that resolves outside `root` (.., absolute, symlinks)."""
-    root_resolved = Path(root).resolve()
     if not isinstance(relative, str) or not relative or "\x00" in relative:
         raise ItemError(f"invalid path {relative!r}")
-    candidate = Path(relative)
-    if candidate.is_absolute():
+    if os.path.isabs(relative):
         raise ItemError(f"path {relative!r} is absolute; paths must stay inside {root}")
-    resolved = _resolve(root_resolved / candidate, relative)
+    root_resolved = os.path.realpath(root)
+    resolved = _realpath(os.path.join(root_resolved, relative), relative)
     if _escapes(root_resolved, resolved):
         raise ItemError(f"path {relative!r} escapes its folder {root}")
-    return resolved
+    return Path(resolved)
 
 
 def inside(root: str | Path, path: str | Path) -> Path:
@@ -112,10 +117,10 @@ def inside(root: str | Path, path: str | Path) -> Path:
         shown = path.relative_to(root)
     except ValueError:
         shown = path
-    resolved = _resolve(path, shown)
-    if _escapes(root.resolve(), resolved):
+    resolved = _realpath(path, shown)
+    if _escapes(os.path.realpath(root), resolved):
         raise ItemError(f"{printable(shown)} escapes its folder (it leads to {printable(resolved)})")
-    return resolved
+    return Path(resolved)
 
 
 def open_inside(root: str | Path, path: str | Path) -> BinaryIO:
