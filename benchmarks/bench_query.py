@@ -95,7 +95,8 @@ def _warm_worker(_: int) -> None:
 
 
 def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) -> dict:
-    from physlabel.query.panel_pool import panel_pool, usable_cpus
+    from physlabel.query.panel_pool import panel_pool
+    from physlabel.stages.executors import usable_cpus
     from physlabel.stages.runner import run_stage
 
     ws = fresh_workspace(template, dest)

@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -140,8 +140,10 @@ def machine() -> str:
         memory = f", {mem_kb / 2 ** 20:.0f} GiB"
     except (OSError, AttributeError):
         memory = ""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return f"{cpu}, {cores} cores{memory}, no GPU" if "gpu" not in cpu.lower() else f"{cpu}, {cores} cores{memory}"
+    from physlabel.stages.executors import usable_cpus
+
+    cores = usable_cpus()
+    return f"{cpu}, {cores} cores{memory}, {'an NVIDIA GPU' if shutil.which('nvidia-smi') else 'no GPU'}"
 
 
 def readme_table(results: dict) -> str:

@@ -4,8 +4,8 @@ from __future__ import annotations
 import click
 
 from physlabel.errors import UserError
-from physlabel.query.panel_pool import usable_cpus
 from physlabel.query.stage import QueryStage
+from physlabel.stages.executors import usable_cpus
 from physlabel.stages.runner import run_stage
 from physlabel.workspace import Workspace
 

@@ -18,10 +18,6 @@ _POOLS: dict[int, ProcessPoolExecutor] = {}
 _LOCK = threading.Lock()
 
 
-def usable_cpus() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-
-
 def panel_pool(workers: int) -> ProcessPoolExecutor | None:
     """The process pool of `workers` panel builders, or None (build in the caller) for 0."""
     if workers <= 0:

@@ -134,12 +134,13 @@ class QueryStage(VLMStage):
     def _panel_jobs(self, ws: Workspace, object_id: str) -> list["PanelJob"]:
         record = ws.object_record(object_id)
         segment = ws.read_record("segment", object_id) or {}
+        gt_parts = (record.get("gt") or {}).get("parts") if self.is_mock else None
         jobs = []
         for view in record["views"]:
             seg = segment.get("views", {}).get(view["name"])
             if seg and seg.get("status") == "ok":
                 jobs.append(PanelJob(str(ws.root), object_id, view, seg, self.panel_size, self.panel_format,
-                                     self.save_panels, self.is_mock))
+                                     self.save_panels, self.is_mock, gt_parts))
         return jobs
 
     def process(self, ws: Workspace, object_id: str) -> dict[str, Any]:
@@ -198,6 +199,7 @@ class PanelJob:
     panel_format: str
     save_panels: bool
     mock: bool
+    gt_parts: dict[str, Any] | None = None  # the object's ground-truth parts, for the mock's hints
 
 
 def view_panels(job: PanelJob) -> tuple[list[tuple[dict[str, Any], bytes, str, dict[str, Any]]], dict | None]:
@@ -210,7 +212,7 @@ def view_panels(job: PanelJob) -> tuple[list[tuple[dict[str, Any], bytes, str, d
         fg = load_mask(ws.object_file(object_id, seg["foreground"])) if seg.get("foreground") else None
     except (ItemError, OSError) as exc:
         return [], {"view": view["name"], "reason": str(exc)}
-    hints_for = _mock_hints(ws, object_id, view, bgr, parts) if job.mock else (lambda pid: {})
+    hints_for = _mock_hints(ws, object_id, view, bgr, parts, job.gt_parts) if job.mock else (lambda pid: {})
     composer = PanelComposer(bgr, parts, foreground=fg, panel=job.panel_size)
     out = []
     for pid in composer.part_ids():
@@ -222,10 +224,10 @@ def view_panels(job: PanelJob) -> tuple[list[tuple[dict[str, Any], bytes, str, d
     return out, None
 
 
-def _mock_hints(ws: Workspace, object_id: str, view: dict, bgr: np.ndarray, parts: np.ndarray):
+def _mock_hints(ws: Workspace, object_id: str, view: dict, bgr: np.ndarray, parts: np.ndarray,
+                gt_parts: dict[str, Any] | None):
     """part id -> what only the mock backend may know (ground truth, a stable key, the mean
     colour); a real model gets the image and the prompt alone."""
-    gt_parts = (ws.object_record(object_id).get("gt") or {}).get("parts")
     truth, gt_map = gt_truth_of_parts(ws, object_id, view, parts)
 
     def hints(pid: int) -> dict[str, Any]:

@@ -4,6 +4,7 @@ stages never know which one ran them."""
 from __future__ import annotations
 
 import collections
+import os
 import time
 from concurrent.futures import Executor as FutureExecutor, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -57,6 +58,11 @@ class LocalExecutor:
             bar.close()
             report.seconds = time.perf_counter() - start
         return report
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 def make_executor(executor: str = "local", *, workers: int = 1, ray_address: str | None = None,

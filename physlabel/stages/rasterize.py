@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import contextlib
 import logging
-import os
 import re
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -34,7 +34,7 @@ from physlabel.material_table import MaterialTable
 from physlabel.physics import YOUNGS_MODES, part_physics
 from physlabel.review.corrections import corrections_state
 from physlabel.shards import PROPERTIES, SPLITS, PaletteEntry, make_row, shard_files, shard_name, write_dataset_card, write_shard
-from physlabel.stages.executors import map_ordered
+from physlabel.stages.executors import map_ordered, usable_cpus
 from physlabel.stages.report import FAILED, ITEM, SKIPPED, WAITING, Outcome, StageReport
 from physlabel.stages.runner import run_item
 from physlabel.workspace import Workspace
@@ -88,10 +88,11 @@ class PhysicsCache:
 def paint_view(fg: np.ndarray, parts: np.ndarray, labels: dict[int, PartLabel],
                physics: PhysicsCache) -> tuple[np.ndarray, list[PaletteEntry]]:
     """Palette index map and palette for one view. Unlabelled parts get NaN entries."""
-    small = parts.min(initial=0) >= 0 and parts.max(initial=0) < 256
+    top = int(parts.max(initial=0))
+    small = parts.min(initial=0) >= 0 and top < 256
     parts_u8 = parts.astype(np.uint8) if small else None
     palette = [PaletteEntry()]  # 0 = background
-    lut = np.zeros(256 if small else int(parts.max(initial=0)) + 1, dtype=np.int32)
+    lut = np.zeros(256 if small else top + 1, dtype=np.int32)
     for pid in _parts_in(fg, parts, parts_u8):
         label = labels.get(pid)
         if label is not None and label.material in physics.table.by_name:
@@ -202,7 +203,7 @@ def _shard_is_current(path: Path, fingerprint: str) -> bool:
 
 def default_threads() -> int:
     """The CPUs this process may use, at most 8 (past that the single Parquet writer limits)."""
-    return max(1, min(8, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
+    return min(8, usable_cpus())
 
 
 def rasterize(ws: Workspace, config: RasterizeConfig = RasterizeConfig(), *, force: bool = False,
@@ -214,12 +215,11 @@ def rasterize(ws: Workspace, config: RasterizeConfig = RasterizeConfig(), *, for
     threads = default_threads() if threads is None else threads
     if threads < 1:
         raise UserError("--threads must be at least 1")
-    with ws.lock():  # also removes temporary files a killed run left (never a finished shard)
-        if threads == 1:
-            return _rasterize(ws, config, force=force, progress=progress, pool=None, ahead=1)
-        # OpenCV's PNG encoder and file reads release the GIL, so threads use several cores
-        with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="rasterize") as pool:
-            return _rasterize(ws, config, force=force, progress=progress, pool=pool, ahead=2 * threads)
+    # OpenCV's PNG encoder and file reads release the GIL, so threads use several cores;
+    # one thread paints in this one
+    threaded = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="rasterize") if threads > 1 else None
+    with ws.lock(), threaded or contextlib.nullcontext():  # the lock also removes a killed run's temporary files
+        return _rasterize(ws, config, force=force, progress=progress, pool=threaded, ahead=2 * threads)
 
 
 def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress: bool,

@@ -227,10 +227,11 @@ class HttpBackend:
     def _endpoint_and_body(self, req: VLMRequest) -> tuple[str, bytes]:
         """The URL and the JSON body. The images go in after encoding the rest: base64 needs
         no JSON escaping, and scanning it cost json.dumps 0.25 ms a panel."""
-        url, payload = self._endpoint_and_payload(req, [f"{self._image_token}{i}@" for i in range(len(req.images))])
+        tokens = [f"{self._image_token}{i}@" for i in range(len(req.images))]
+        url, payload = self._endpoint_and_payload(req, tokens)
         text = json.dumps(payload)
-        for i, image in enumerate(req.images):
-            text = text.replace(f"{self._image_token}{i}@", base64.b64encode(image).decode("ascii"), 1)
+        for token, image in zip(tokens, req.images):
+            text = text.replace(token, base64.b64encode(image).decode("ascii"), 1)
         return url, text.encode()
 
     def _endpoint_and_payload(self, req: VLMRequest, images: list[str]) -> tuple[str, dict[str, Any]]:
