@@ -122,3 +122,20 @@ def test_scene_depth_keeps_a_part_in_front_that_does_not_stand_on_the_floor():
     assert (fg & (part == 1)).sum() > 0.9 * (part == 1).sum()
     assert (fg & (part == 3)).sum() > 0.9 * (part == 3).sum()
     assert _iou(fg, part > 0) > 0.85
+
+
+def test_scene_depth_keeps_the_legs_under_a_table_but_not_an_object_behind_it():
+    """A table's rear legs stand on the floor behind most of its top, as another object
+    behind it does; they lie under its footprint on the floor, the other object does not
+    (the rear legs were dropped: photo corpus tables and stools kept 40-60 % of their legs).
+    Legs 1-2 px wide survive (no opening of the depth mask)."""
+    legs = [(2, Solid(Box((sx * 0.42, sy * 0.27, 0.35), (0.02, 0.02, 0.35)))) for sx in (-1, 1) for sy in (-1, 1)]
+    shapes = [(1, Solid(Box((0, 0, 0.72), (0.5, 0.33, 0.03)))), *legs,
+              (3, Solid(Box((-1.4, 0.5, 0.3), (0.2, 0.2, 0.3))))]  # another object, behind
+    depth, part, K = _cast_scene(shapes, (2.4, 0.9, 1.7), (0, 0, 0.35), 24, 128)
+    assert (part == 3).any() and (part == 2).sum() > 100
+    rgb = np.random.default_rng(1).integers(60, 200, depth.shape + (3,), dtype=np.uint8)
+    fg = estimate_foreground(rgb, depth, K)
+    assert fg[part == 2].mean() > 0.85  # all four legs, the rear ones too
+    assert _iou(fg, (part == 1) | (part == 2)) > 0.9
+    assert not (fg & (part == 3)).any()

@@ -72,13 +72,16 @@ def _central_component(mask: np.ndarray, min_share: float = 0.01) -> np.ndarray:
     return cc == best
 
 
-def _clean(fg: np.ndarray, fill: bool = True) -> np.ndarray:
-    """Open/close, drop specks below 1 % of the largest component, fill holes."""
+def _clean(fg: np.ndarray, fill: bool = True, smooth: bool = True) -> np.ndarray:
+    """Open/close (unless not `smooth`), drop specks below 1 % of the largest component,
+    fill holes."""
     h, w = fg.shape
-    r = max(1, min(h, w) // 128)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    fg = cv2.morphologyEx(fg.astype(np.uint8), cv2.MORPH_OPEN, kernel)
-    fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, kernel)
+    fg = fg.astype(np.uint8)
+    if smooth:
+        r = max(1, min(h, w) // 128)
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, kernel)
+        fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, kernel)
     k, cc, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
     if k <= 1:
         return np.zeros((h, w), bool)
@@ -216,6 +219,27 @@ def depth_foreground(depth: np.ndarray, K=None, seed: int = 0) -> np.ndarray | N
     low = valid & (height <= np.maximum(3 * floor_tol, 2 * footprint))
     grounded = set(np.flatnonzero(np.bincount(cc[low], minlength=k) >= 3).tolist())
     box = np.ones((7, 7), np.uint8)
+    # floor-plane coordinates of every point (two axes in the plane): what stands under
+    # the object (a table's or stool's rear legs) lies inside its footprint, another
+    # object behind it outside
+    e1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    plane = np.stack([P @ e1, P @ np.cross(n, e1)], -1)
+
+    def under(body: np.ndarray, c: int) -> bool:
+        """Half of piece c's points project (along the floor normal) into the body's
+        footprint on the floor (its convex hull, grown by 5 % of its size)."""
+        pts = plane[body & valid]
+        if len(pts) < 3:
+            return False
+        lo, span = pts.min(0), max(float(np.ptp(pts, 0).max()), 1e-9)
+        scale = 1000.0 / span
+        hull = cv2.convexHull(((pts - lo) * scale).astype(np.float32))
+        q = (plane[(cc == c) & valid] - lo) * scale
+        if len(q) > 400:
+            q = q[:: len(q) // 400]
+        inside = [cv2.pointPolygonTest(hull, (float(x), float(y)), True) >= -50.0 for x, y in q]
+        return float(np.mean(inside)) >= 0.5 if inside else False
 
     def grow(seed: int) -> set[int]:
         chosen = {seed}
@@ -225,7 +249,8 @@ def depth_foreground(depth: np.ndarray, K=None, seed: int = 0) -> np.ndarray | N
             beside = set(np.unique(cc[(cv2.dilate(body.astype(np.uint8), box) > 0) & ~body]).tolist())
             add = {c for c in live if c in beside and c not in chosen
                    and (zlo[c][1] >= z0 or c not in grounded and zlo[c][1] >= z0 - 0.7 * (z1 - z0))
-                   and zlo[c][0] <= z1 + 0.3 * (z1 - z0) and not (zlo[c][0] >= zmid and c in grounded)}
+                   and zlo[c][0] <= z1 + 0.3 * (z1 - z0)
+                   and not (zlo[c][0] >= zmid and c in grounded and not under(body, c))}
             if not add:
                 break
             chosen |= add
@@ -243,7 +268,7 @@ def depth_foreground(depth: np.ndarray, K=None, seed: int = 0) -> np.ndarray | N
         lo = cv2.erode(np.where(fg, z, np.float32(1e9)), box)
         hi = cv2.dilate(np.where(fg, z, np.float32(0)), box)
         fg |= cut & above & (z <= hi * 1.03) & (z >= lo / 1.03)
-    return _clean(fg, fill=False)
+    return _clean(fg, fill=False, smooth=False)
 
 
 # ----------------------------------------------------------------------------- GrabCut
