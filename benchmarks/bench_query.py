@@ -15,13 +15,15 @@ each part is one call (the figures say so: calls = parts).
    process, answering every request after --delay s) with N requests in flight. Offered
    = N / delay parts/s (the ideal); achieved = calls / wall seconds; efficiency = their
    ratio. The client uses `--panel-workers` as the command's default does (the CPUs
-   available), started before the clock (a long run starts them once). CPU use of the client (all its processes) and of the server is reported,
-   so the point where this machine's cores saturate shows.
+   available), started before the clock (a long run starts them once). CPU use during
+   the run of the client (its process and the panel workers, without their start) and of
+   the server is reported, so the point where this machine's cores saturate shows.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import resource
 import shutil
@@ -111,6 +113,8 @@ def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) ->
         stage = _real_path_stage()(backend="http", panel_workers=workers,
                                    backend_options={"url": url, "model": "bench", "concurrency": in_flight})
         server_cpu0 = _process_cpu_s(server.pid)
+        # the workers' start (imports) is not the run's: their CPU so far is left out
+        workers_cpu0 = sum(_process_cpu_s(p.pid) for p in multiprocessing.active_children())
         self0, kids0 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         report = run_stage(ws, stage, progress=False)  # the panel workers exit at its end
@@ -121,7 +125,7 @@ def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) ->
         server.kill()
         server.wait()
     client_cpu = sum(getattr(b, k) - getattr(a, k) for a, b in ((self0, self1), (kids0, kids1))
-                     for k in ("ru_utime", "ru_stime"))
+                     for k in ("ru_utime", "ru_stime")) - workers_cpu0
     made, parts = ws.read_report("query")["calls_made"], parts_in(ws)
     offered = in_flight / delay
     return {"in_flight": in_flight, "parts": parts, "calls": made, "seconds": seconds,

@@ -103,10 +103,32 @@ def safe_join(root: str | Path, relative: str) -> Path:
     if os.path.isabs(relative):
         raise ItemError(f"path {relative!r} is absolute; paths must stay inside {root}")
     root_resolved = os.path.realpath(root)
-    resolved = _realpath(os.path.join(root_resolved, relative), relative)
+    resolved = _plain_below(root_resolved, relative) or _realpath(os.path.join(root_resolved, relative), relative)
     if _escapes(root_resolved, resolved):
         raise ItemError(f"path {relative!r} escapes its folder {root}")
     return Path(resolved)
+
+
+def _plain_below(root_resolved: str, relative: str) -> str | None:
+    """root_resolved/relative when no component of `relative` is a link, `..` or empty
+    (one lstat per component below the root, where realpath would check every component
+    from /), else None: realpath decides."""
+    path = root_resolved
+    for name in relative.split(os.sep):
+        if name in ("", "..") or (os.altsep and os.altsep in name):
+            return None
+        if name == ".":
+            continue
+        path = os.path.join(path, name)
+        try:
+            mode = os.lstat(path).st_mode
+        except FileNotFoundError:
+            return None  # realpath names what is missing the way the callers expect
+        except OSError:
+            return None
+        if stat.S_ISLNK(mode):
+            return None
+    return path
 
 
 def inside(root: str | Path, path: str | Path) -> Path:

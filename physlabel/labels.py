@@ -100,13 +100,15 @@ def _source_labels(ws: Workspace, object_id: str, source: str) -> dict[tuple[str
     raise ValueError(f"unknown label source {source!r}")
 
 
-def view_part_map(ws: Workspace, object_id: str, view: dict[str, Any], source: str) -> tuple[np.ndarray, np.ndarray]:
-    """(foreground bool HxW, part ids int32 HxW, 0 = no part) for one view entry."""
+def view_part_map(ws: Workspace, object_id: str, view: dict[str, Any], source: str, *,
+                  stored_dtype: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(foreground bool HxW, part ids HxW, 0 = no part) for one view entry; ids as int32,
+    or as stored (uint8 or uint16) with `stored_dtype`."""
     size = (view["width"], view["height"])
     if source == "gt":
         if not view.get("gt_parts"):
             raise ItemError(f"view {view['name']} has no ground-truth part map")
-        parts = read_label_png(ws.object_file(object_id, view["gt_parts"]))
+        parts = read_label_png(ws.object_file(object_id, view["gt_parts"]), stored_dtype=stored_dtype)
         fg = parts > 0
         if view.get("mask"):
             fg |= load_mask(ws.object_file(object_id, view["mask"]), size)
@@ -116,7 +118,7 @@ def view_part_map(ws: Workspace, object_id: str, view: dict[str, Any], source: s
     if not entry or entry.get("status") != "ok":
         reason = (entry or {}).get("reason", "not segmented")
         raise ItemError(f"view {view['name']} has no part map ({reason})")
-    parts = read_label_png(ws.object_file(object_id, entry["parts"]))
+    parts = read_label_png(ws.object_file(object_id, entry["parts"]), stored_dtype=stored_dtype)
     if (parts.shape[1], parts.shape[0]) != size:
         raise ItemError(f"view {view['name']}: part map size differs from the image")
     fg = load_mask(ws.object_file(object_id, entry["foreground"]), size) if entry.get("foreground") else parts > 0

@@ -29,8 +29,10 @@ def _view(seed: int = 0, size: int = 200) -> tuple[np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("panel", [64, 96])
 def test_spliced_jpeg_is_the_encoders_file_for_the_whole_canvas(panel):
     bgr, parts = _view()
+    parts[101, 101] = 6  # one pixel: gone from the panel-size part map, so nothing is highlighted
     composer = PanelComposer(bgr, parts, panel=panel)
-    for pid in (1, 3, 5):
+    assert not (composer.small_parts == 6).any()
+    for pid in (1, 3, 6, 5, 1):  # per part only the rows its highlight touched are encoded again
         data, mime = composer.encoded(pid, "jpeg")
         canvas = cv2.cvtColor(composer.compose(pid), cv2.COLOR_RGB2BGR)
         ok, whole = cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, 90,

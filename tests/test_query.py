@@ -248,10 +248,12 @@ def _fill_cache(args):
 
 def test_cache_shared_by_processes(tmp_path):
     import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
 
     from physlabel.vlm.cache import CallCache
 
     path = tmp_path / "cache.sqlite"
-    with multiprocessing.get_context("spawn").Pool(4) as pool:
+    # an executor, not multiprocessing.Pool: a worker that dies fails the test instead of hanging it
+    with ProcessPoolExecutor(4, mp_context=multiprocessing.get_context("spawn")) as pool:
         assert sorted(pool.map(_fill_cache, [(path, w) for w in range(4)])) == [0, 1, 2, 3]
     assert len(CallCache(path)) == 600

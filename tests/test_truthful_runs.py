@@ -84,7 +84,7 @@ def test_refused_connections_are_named_and_stop_the_stage_after_a_run_of_them():
     for _ in range(MAX_CONSECUTIVE_REFUSALS - 1):
         with pytest.raises(VLMError) as err:
             backend.complete(request)
-        assert err.value.kind == "connection_refused"  # not "timeout" (urllib3 2 subclasses it)
+        assert err.value.kind == "connection_refused"  # not "timeout"
     with pytest.raises(ServiceUnavailable, match=f"refused {MAX_CONSECUTIVE_REFUSALS} calls in a row"):
         backend.complete(request)
 

@@ -1,9 +1,9 @@
 """The three-panel query image: whole object | part highlighted | tight crop of the part.
 
-Per view, the whole-object panel (and its JPEG encoding), its dimmed copy and the part
+Per view, the whole-object panel, its dimmed copy (and their JPEG encodings) and the part
 map at panel resolution are made once, in BGR, the order the JPEG encoder takes; each
-part then costs a select and a contour inside the part's box, one crop and the encoding
-of its two panels (benchmarks/bench_query.py).
+part then costs a select and a contour inside the part's box, one crop, and the encoding
+of the crop and of the MCU rows its highlight touched (benchmarks/bench_query.py).
 """
 from __future__ import annotations
 
@@ -69,9 +69,11 @@ class PanelComposer:
         self.rest = np.empty((panel, 2 * panel, 3), np.uint8)
         self.rest[:, :panel] = self.dimmed
         self.rest[:, panel - SEPARATOR:panel] = 255
-        self._dirty: tuple[int, int, int, int] | None = None
+        self._dirty: tuple[int, int, int, int] | None = None  # the box the last part changed
+        self._changed: tuple[int, int] | None = None  # rows (y0, y1) of the highlighted panel the current part changed
         self._thickness = max(1, panel // 150)
-        self._first_rows: dict[int, JpegRows] = {}  # quality -> the first panel's JPEG runs
+        # quality -> the JPEG runs of the first panel and of the dimmed one (per view)
+        self._first_rows: dict[int, tuple[JpegRows, JpegRows]] = {}
 
     def part_ids(self) -> list[int]:
         """The ids (> 0) present in the view, ascending."""
@@ -95,6 +97,7 @@ class PanelComposer:
             highlighted[y0:y1, p - SEPARATOR:] = 255
         small = self.small_parts == part_id
         box = _bbox(small)
+        self._changed = None
         if box is not None:  # the select and the contour need only the part's box
             x0, y0, x1, y1 = box
             inside = small[y0:y1, x0:x1].view(np.uint8)
@@ -104,6 +107,7 @@ class PanelComposer:
             cv2.drawContours(highlighted, contours, -1, _OUTLINE_BGR, self._thickness)
             grow = self._thickness + 1  # the outline reaches past the box
             self._dirty = (max(x0 - grow, 0), max(y0 - grow, 0), min(x1 + grow, p), min(y1 + grow, p))
+            self._changed = self._dirty[1], self._dirty[3]
             highlighted[:, p - SEPARATOR:] = 255
         square = _square(_bbox(self.parts == part_id), self.parts.shape, self.margin)
         self.rest[:, p:] = _crop(self.bgr, square, p)
@@ -115,15 +119,30 @@ class PanelComposer:
 
     def encoded(self, part_id: int, fmt: str = "jpeg", quality: int = 90) -> tuple[bytes, str]:
         """The part's three-panel image, encoded: what the query stage sends. A JPEG of
-        whole MCUs reuses the first panel's encoding (query/jpeg_rows.py): the same bytes
-        as encoding the whole canvas, for two thirds of the work."""
+        whole MCUs is spliced (query/jpeg_rows.py) from the first panel's runs and the
+        dimmed panel's, both encoded once per view, with only the MCU rows the highlight
+        changed and the crop encoded per part: the same bytes as encoding the whole canvas."""
         rest = self._fill(part_id)
-        if fmt != "jpeg" or self.panel % MCU:
+        p = self.panel
+        if fmt != "jpeg" or p % MCU:
             return _encode_bgr(np.hstack([self.first, rest]), fmt, quality)
-        first = self._first_rows.get(quality)
-        if first is None:
-            first = self._first_rows[quality] = encode_rows(self.first, self.panel, quality)
-        return splice([first, encode_rows(rest, self.panel, quality)], [1, 2]), "image/jpeg"
+        if quality not in self._first_rows:
+            self._first_rows[quality] = encode_rows(self.first, p, quality), encode_rows(self._unhighlighted(), p, quality)
+        first, dimmed = self._first_rows[quality]
+        runs = dimmed.runs
+        if self._changed is not None:
+            r0, r1 = self._changed[0] // MCU, -(-self._changed[1] // MCU)
+            strip = encode_rows(np.ascontiguousarray(rest[r0 * MCU:r1 * MCU, :p]), p, quality)
+            runs = runs[:r0] + strip.runs + runs[r1:]
+        highlighted = JpegRows(header=dimmed.header, width_at=dimmed.width_at, runs=runs)
+        crop = encode_rows(np.ascontiguousarray(rest[:, p:]), p, quality)
+        return splice([first, highlighted, crop], [1, 1, 1]), "image/jpeg"
+
+    def _unhighlighted(self) -> np.ndarray:
+        """The highlighted panel with no part highlighted: dimmed, with the separator."""
+        base = self.dimmed.copy()
+        base[:, self.panel - SEPARATOR:] = 255
+        return base
 
 
 def compose_panels(rgb: np.ndarray, parts: np.ndarray, part_id: int, **kw) -> np.ndarray:

@@ -25,7 +25,7 @@ from physlabel.query.panels import PanelComposer
 from physlabel.query.panel_pool import close_panel_pools, panel_pool
 from physlabel.stages.executors import map_ordered
 from physlabel.identity import fingerprint
-from physlabel.vlm.base import TRANSIENT_KINDS, VLMRequest, backend_identity, build_backend
+from physlabel.vlm.base import TRANSIENT_KINDS, EncodedImage, VLMRequest, backend_identity, build_backend
 from physlabel.vlm.cache import CallCache
 from physlabel.vlm.client import CallResult, VLMClient
 from physlabel.vlm.prompts import load_template, render
@@ -220,7 +220,8 @@ def view_panels(job: PanelJob) -> tuple[list[tuple[dict[str, Any], bytes, str, d
         if job.save_panels:
             ext = "png" if job.panel_format == "png" else "jpg"
             atomic_write_bytes(ws.object_dir(object_id) / "query" / f"{view['name']}_p{pid}.{ext}", data)
-        out.append(({"view": view["name"], "part": pid}, data, mime, hints_for(pid)))
+        # digest and base64 made here, in the panel worker: the requests' process only sends
+        out.append(({"view": view["name"], "part": pid}, EncodedImage.of(data), mime, hints_for(pid)))
     return out, None
 
 

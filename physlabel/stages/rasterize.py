@@ -89,37 +89,42 @@ def paint_view(fg: np.ndarray, parts: np.ndarray, labels: dict[int, PartLabel],
                physics: PhysicsCache) -> tuple[np.ndarray, list[PaletteEntry]]:
     """Palette index map and palette for one view. Unlabelled parts get NaN entries."""
     top = int(parts.max(initial=0))
-    small = parts.min(initial=0) >= 0 and top < 256
-    parts_u8 = parts.astype(np.uint8) if small else None
+    small = parts.dtype == np.uint8 or parts.min(initial=0) >= 0 and top < 256
+    parts_u8 = parts.astype(np.uint8, copy=False) if small else None
+    fg_u8 = fg.view(np.uint8) if fg.dtype == bool else (fg > 0).view(np.uint8)
+    ids, orphans = _parts_in(fg_u8, parts, parts_u8)
     palette = [PaletteEntry()]  # 0 = background
     lut = np.zeros(256 if small else top + 1, dtype=np.int32)
-    for pid in _parts_in(fg, parts, parts_u8):
+    for pid in ids:
         label = labels.get(pid)
         if label is not None and label.material in physics.table.by_name:
             palette.append(physics.entry(label, pid))
         else:
             palette.append(PaletteEntry(part_id=pid))
         lut[pid] = len(palette) - 1
-    orphans = fg & (parts <= 0)  # foreground the segmentation left without a part: invalid, not background
-    has_orphans = bool(orphans.any())
-    if has_orphans:
+    if orphans:  # foreground the segmentation left without a part: invalid, not background
         palette.append(PaletteEntry())
-    if small and len(palette) <= 256:  # the common case: one table lookup (cv2.LUT) per pixel
-        index = cv2.LUT(parts_u8, lut.astype(np.uint8))
-    else:
-        index = lut[np.clip(parts, 0, None)]
-    if has_orphans:
-        index[orphans] = len(palette) - 1
-    index[~fg] = 0
+    if small and len(palette) <= 256:  # the common case: OpenCV passes over uint8 maps
+        # part 0 and everything outside the foreground look up index 0
+        index = cv2.LUT(cv2.bitwise_and(parts_u8, parts_u8, mask=fg_u8), lut.astype(np.uint8))
+        if orphans:
+            index[(parts_u8 == 0) & (fg_u8 > 0)] = len(palette) - 1
+        return index, palette
+    index = lut[np.clip(parts, 0, None)]
+    if orphans:
+        index[fg & (parts <= 0)] = len(palette) - 1
+    index[fg_u8 == 0] = 0
     return index, palette
 
 
-def _parts_in(fg: np.ndarray, parts: np.ndarray, parts_u8: np.ndarray | None) -> list[int]:
-    """Ids (> 0) of the parts with a pixel in the foreground, ascending."""
+def _parts_in(fg_u8: np.ndarray, parts: np.ndarray, parts_u8: np.ndarray | None) -> tuple[list[int], int]:
+    """Ids (> 0) of the parts with a pixel in the foreground, ascending, and the number of
+    foreground pixels in no part."""
     if parts_u8 is not None:  # a masked histogram: one pass, no copy of the selected pixels
-        hist = cv2.calcHist([parts_u8], [0], np.ascontiguousarray(fg, dtype=np.uint8), [256], [0, 256]).ravel()
-        return [int(i) for i in np.flatnonzero(hist[1:]) + 1]
-    return [int(i) for i in np.unique(parts[fg & (parts > 0)])]
+        hist = cv2.calcHist([parts_u8], [0], fg_u8, [256], [0, 256]).ravel()
+        return [int(i) for i in np.flatnonzero(hist[1:]) + 1], int(hist[0])
+    inside = parts[fg_u8 > 0]
+    return [int(i) for i in np.unique(inside[inside > 0])], int((inside <= 0).sum())
 
 
 def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCache,
@@ -129,7 +134,7 @@ def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCac
     rows, skipped = [], []
     for view in record["views"]:
         try:
-            fg, parts = view_part_map(ws, object_id, view, source)
+            fg, parts = view_part_map(ws, object_id, view, source, stored_dtype=True)
         except ItemError as exc:  # e.g. a view the segmenter could not split: the others go on
             skipped.append(str(exc))
             continue

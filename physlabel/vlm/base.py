@@ -6,6 +6,8 @@ measuring what refinement buys — its records say "mock": true).
 """
 from __future__ import annotations
 
+import base64
+import hashlib
 import inspect
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -13,6 +15,28 @@ from typing import Any, Protocol
 from physlabel.errors import UserError
 
 BACKENDS = ("http", "local", "mock")
+
+
+class EncodedImage(bytes):
+    """Encoded image bytes with their SHA-256 digest (the cache key's) and base64 form
+    (an HTTP body's) computed once, where the image is made: in a panel worker process,
+    not in the one process that keeps every request in flight. Plain bytes work wherever
+    this does; the two are then computed on use."""
+
+    @classmethod
+    def of(cls, data: bytes) -> "EncodedImage":
+        image = cls(data)
+        image.sha256 = hashlib.sha256(data).digest()
+        image.b64 = base64.b64encode(data)
+        return image
+
+
+def image_sha256(image: bytes) -> bytes:
+    return getattr(image, "sha256", None) or hashlib.sha256(image).digest()
+
+
+def image_b64(image: bytes) -> bytes:
+    return getattr(image, "b64", None) or base64.b64encode(image)
 
 
 @dataclass

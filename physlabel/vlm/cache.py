@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, TypeVar
 
 from physlabel.errors import UserError
+from physlabel.vlm.base import image_sha256
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +55,7 @@ def cache_key(*, images: list[bytes], prompt: str, prompt_version: str, backend:
         h.update(part.encode())
         h.update(b"\x00")
     for image in images:
-        h.update(hashlib.sha256(image).digest())
+        h.update(image_sha256(image))  # computed once, where the image was made
     return h.hexdigest()
 
 

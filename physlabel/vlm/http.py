@@ -15,7 +15,6 @@ The API key comes from an environment variable and is never logged, stored or ca
 """
 from __future__ import annotations
 
-import base64
 import email.utils
 import logging
 import os
@@ -27,12 +26,11 @@ import uuid
 from typing import Any
 
 import json
-import urllib3
-from urllib3.exceptions import HTTPError as TransportError, NewConnectionError, TimeoutError as TransportTimeout
 
 from physlabel.errors import ServiceUnavailable, UserError
-from physlabel.vlm.base import Completion, VLMError, VLMRequest, turns
+from physlabel.vlm.base import Completion, VLMError, VLMRequest, image_b64, turns
 from physlabel.vlm.constrain import compact_regex, gbnf, token_budget
+from physlabel.vlm.transport import ConnectionRefused, Transport, TransportError, TransportTimeout
 
 log = logging.getLogger(__name__)
 DIALECTS = ("openai", "vllm", "llamacpp", "llama-cpp-python", "ollama")
@@ -98,11 +96,12 @@ class HttpBackend:
         self.max_tokens, self.temperature = max_tokens, temperature
         self.api_key_env = api_key_env
         self._limiter = RateLimiter(rps)
-        self._http: urllib3.PoolManager | None = None
+        self._http = Transport(connect_timeout=connect_timeout, read_timeout=read_timeout)
         self._http_lock = threading.Lock()
         self._refusals = 0  # consecutive calls that ended refused (no server listening)
         self._vllm_legacy: bool | None = None  # vLLM before 0.10.2 knows guided_regex only
         self._image_token = f"@physlabel-image-{uuid.uuid4().hex}-"  # stands for an image in the JSON body
+        self._image_slot = re.compile(re.escape(self._image_token) + r"(\d+)@")
 
     def params(self) -> dict[str, Any]:
         return {"dialect": self.dialect, "temperature": self.temperature, "max_tokens": self.max_tokens}
@@ -114,9 +113,8 @@ class HttpBackend:
         url = f"{self.base_url}/api/tags" if self.dialect == "ollama" else f"{self.base_url}/v1/models"
         where = f"the model server at {self.base_url}"
         try:
-            resp = self._pool().request("GET", url, headers=self._headers(), timeout=urllib3.Timeout(
-                connect=self.timeout[0], read=min(self.timeout[1], 30.0)))
-        except NewConnectionError:
+            resp = self._http.request("GET", url, headers=self._headers(), read_timeout=min(self.timeout[1], 30.0))
+        except ConnectionRefused:
             raise ServiceUnavailable(f"{where} refuses connections (is it running? check --url)") from None
         except TransportTimeout:
             raise ServiceUnavailable(f"{where} did not answer within {min(self.timeout[1], 30.0):g} s") from None
@@ -149,24 +147,13 @@ class HttpBackend:
 
     def __getstate__(self):  # connections and locks are rebuilt in the receiving process
         state = dict(self.__dict__)
-        state.update(_http=None, _http_lock=None,
+        state.update(_http_lock=None,
                      _limiter=RateLimiter(1.0 / self._limiter.interval if self._limiter.interval else None))
         return state
 
     def __setstate__(self, state):
         self.__dict__.update(state)
         self._http_lock = threading.Lock()
-
-    def _pool(self) -> urllib3.PoolManager:
-        """One thread-safe connection pool (keep-alive, `concurrency` connections); urllib3
-        directly, because requests' per-call overhead showed in the client's throughput."""
-        if self._http is None:
-            with self._http_lock:
-                if self._http is None:
-                    self._http = urllib3.PoolManager(
-                        maxsize=self.concurrency, retries=False,
-                        timeout=urllib3.Timeout(connect=self.timeout[0], read=self.timeout[1]))
-        return self._http
 
     def _headers(self) -> dict[str, str]:
         headers = {"Content-Type": "application/json"}
@@ -215,7 +202,7 @@ class HttpBackend:
         if self._vllm_legacy is None:
             legacy = False
             try:
-                resp = self._pool().request("GET", f"{self.base_url}/version", headers=self._headers())
+                resp = self._http.request("GET", f"{self.base_url}/version", headers=self._headers())
                 if resp.status == 200:
                     numbers = [int(x) for x in re.findall(r"\d+", str(json.loads(resp.data).get("version", "")))[:3]]
                     legacy = bool(numbers) and tuple(numbers + [0, 0])[:3] < (0, 10, 2)
@@ -225,14 +212,12 @@ class HttpBackend:
         return self._vllm_legacy
 
     def _endpoint_and_body(self, req: VLMRequest) -> tuple[str, bytes]:
-        """The URL and the JSON body. The images go in after encoding the rest: base64 needs
-        no JSON escaping, and scanning it cost json.dumps 0.25 ms a panel."""
-        tokens = [f"{self._image_token}{i}@" for i in range(len(req.images))]
-        url, payload = self._endpoint_and_payload(req, tokens)
-        text = json.dumps(payload)
-        for token, image in zip(tokens, req.images):
-            text = text.replace(token, base64.b64encode(image).decode("ascii"), 1)
-        return url, text.encode()
+        """The URL and the JSON body. The images' base64 goes in after encoding the rest:
+        it needs no JSON escaping, and scanning it cost json.dumps 0.25 ms a panel."""
+        url, payload = self._endpoint_and_payload(req, [f"{self._image_token}{i}@" for i in range(len(req.images))])
+        pieces = self._image_slot.split(json.dumps(payload))  # text, image index, text, ...
+        body = [p.encode() if k % 2 == 0 else image_b64(req.images[int(p)]) for k, p in enumerate(pieces)]
+        return url, b"".join(body)
 
     def _endpoint_and_payload(self, req: VLMRequest, images: list[str]) -> tuple[str, dict[str, Any]]:
         budget = self._budget(req.schema)
@@ -275,7 +260,7 @@ class HttpBackend:
             self._limiter.wait()
             wait: float | None = None
             try:
-                resp = self._pool().request("POST", url, body=body, headers=self._headers())
+                resp = self._http.request("POST", url, body=body, headers=self._headers())
                 status = resp.status
                 if status == 429:
                     last_kind, last_msg = "http_429", f"rate limited (HTTP 429{server_message(resp.data)})"
@@ -293,7 +278,7 @@ class HttpBackend:
                         self._count_refusal(False)
                         return Completion(text=text, usage=usage, latency_s=time.perf_counter() - start, attempts=attempt,
                                           finish_reason=finish)
-            except NewConnectionError:  # before TimeoutError: urllib3 2 makes it a ConnectTimeoutError
+            except ConnectionRefused:
                 last_kind, last_msg = "connection_refused", "connection refused (no server listening)"
             except TransportTimeout:
                 last_kind, last_msg = "timeout", f"no answer within {self.timeout[1]:g} s"
