@@ -270,11 +270,45 @@ def test_a_part_split_the_same_way_in_every_view_is_one_track(synth_src):
     # a different part (another ground-truth id) stays out of it
     others = {tracks[(v.name, q)] for v in views for q in v.part_ids() if q not in (part, piece)}
     assert tracks[(cut[0].name, part)] not in others
-    # without the surface pass the two surfaces are two tracks
-    import physlabel.refine.correspondence as corr
-    try:
-        corr.join_surfaces = lambda tracks, *a: tracks
-        split = build_tracks(views).track_of()
-    finally:
-        corr.join_surfaces = join_surfaces
-    assert split[(cut[0].name, part)] != split[(cut[0].name, piece)]
+    # the surface pass alone joins the two surfaces' tracks (the first two passes now join
+    # them here too, through the first view's whole region) and keeps the other parts out
+    import numpy as np
+
+    from physlabel.refine.correspondence import all_overlaps
+
+    rng = np.random.default_rng(0)
+    upper = [(v.name, piece) for v in views[1:] if (v.parts == piece).any()]
+    lower = [(v.name, part) for v in views if (v.parts == part).any()]
+    others = {p for v in views for p in v.part_ids()} - {part, piece}
+    rest = [[(v.name, p) for v in views if (v.parts == p).any()] for p in sorted(others)]
+    joined = join_surfaces([lower, upper, *rest], views, all_overlaps(views, rng), rng)
+    assert sorted(lower + upper) in joined  # one track, and no other part in it
+
+
+def test_a_region_over_two_parts_matches_the_larger_part_more_strongly_than_the_smaller(synth_src):
+    """Same-finish parts (a bookcase's back and shelves) are often one region in some views.
+    Such a region holds all of the smaller part's samples, so by the stronger overlap
+    direction alone the smaller part's regions of the other views matched it as strongly
+    (1.0) as the larger part's own regions, and tracks mixed both parts (clean corpus, seed
+    0: pair precision 0.84). Edges weigh both directions (geometric mean): the region's
+    edge to the smaller part's region is weaker than to the larger part's."""
+    import numpy as np
+
+    from physlabel.refine.correspondence import build_tracks
+
+    views = _synth_views(synth_src, "obj_00000")
+    first = views[0]
+    ids = [int(p) for p in np.unique(first.parts) if p > 0]
+    a, b = sorted(ids, key=lambda p: -(first.parts == p).sum())[:2]
+    first.parts[first.parts == b] = a  # one region over both parts in the first view
+    tracks = build_tracks(views)
+    weight = {(tuple(e["a"]), tuple(e["b"])): e["weight"] for e in tracks.edges}
+    weight.update({(y, x): w for (x, y), w in list(weight.items())})
+    apart = [v for v in views[1:] if (v.parts == a).sum() > 50 and (v.parts == b).sum() > 50]
+    assert apart
+    for v in apart:
+        to_a, to_b = weight.get(((first.name, a), (v.name, a)), 0.0), weight.get(((first.name, a), (v.name, b)), 0.0)
+        assert to_a > to_b + 0.1, (v.name, to_a, to_b)
+    # and the track of the region is the larger part's
+    track = tracks.track_of()
+    assert all(track[(first.name, a)] == track[(v.name, a)] for v in apart)

@@ -2,7 +2,9 @@
 
 Geometric when depth, intrinsics and poses exist: a part's pixels are unprojected with
 their depth, reprojected into every other view, kept where that view's depth agrees (the
-occlusion test), and counted per part they land on. Otherwise appearance: mean colour,
+occlusion test), and counted per part they land on; an edge weighs both directions (the
+geometric mean of the two shares), so a region over two parts matches the larger part's
+regions of other views more strongly than the smaller part's. Otherwise appearance: mean colour,
 relative size and position inside the object's box. Either way pairs are merged greedily,
 strongest evidence first, never putting two parts of one view into the same track.
 
@@ -138,23 +140,33 @@ def _appearance_edges(views: list[ViewParts]) -> list[tuple[float, tuple[str, in
     return edges
 
 
+def all_overlaps(views: list[ViewParts], rng: np.random.Generator) -> dict[tuple[str, int, str, int], float]:
+    """(view, part, other view, other part) -> share of the part's visible samples that
+    land on the other part, for every ordered pair of views."""
+    overlaps = {}
+    for a in views:
+        for b in views:
+            if a is not b:
+                for (p, q), frac in _reproject_overlaps(a, b, rng).items():
+                    overlaps[(a.name, p, b.name, q)] = frac
+    return overlaps
+
+
 def build_tracks(views: list[ViewParts], *, seed: int = 0) -> Tracks:
     nodes = [(v.name, p) for v in views for p in v.part_ids()]
     if len(views) <= 1:
         return Tracks(members=[[n] for n in nodes], method="single")
     if all(v.has_geometry for v in views):
         rng = np.random.default_rng(seed)
-        overlaps = {}
-        for a in views:
-            for b in views:
-                if a is not b:
-                    for (p, q), frac in _reproject_overlaps(a, b, rng).items():
-                        overlaps[(a.name, p, b.name, q)] = frac
+        overlaps = all_overlaps(views, rng)
         edges = []
         for (an, p, bn, q), frac in overlaps.items():
-            if an < bn:  # both directions must see some overlap; the stronger one counts
+            if an < bn:
+                # both directions count (geometric mean): a region over two parts holds all
+                # of the smaller part's samples, and by the stronger direction alone the
+                # smaller part's regions of other views matched it as well as the larger's
                 back = overlaps.get((bn, q, an, p), 0.0)
-                weight = max(frac, back) if min(frac, back) >= 0.1 else 0.0
+                weight = (frac * back) ** 0.5
                 if weight >= MIN_OVERLAP:
                     edges.append((weight, (an, p), (bn, q)))
         members = join_surfaces(join_pieces(_merge(nodes, edges), overlaps), views, overlaps, rng)
