@@ -21,6 +21,7 @@ import numpy as np
 MCU = 16  # pixels per MCU side at 4:2:0, OpenCV's default sampling
 _RESTART = re.compile(rb"\xff[\xd0-\xd7]")  # RST0..7; a data byte 0xFF is always followed by 0x00
 _EOI = b"\xff\xd9"
+_RST = [bytes((0xFF, 0xD0 + i)) for i in range(8)]
 
 
 @dataclass(frozen=True)
@@ -69,14 +70,10 @@ def splice(columns: list[JpegRows], runs_per_row: list[int]) -> bytes:
     rows = len(columns[0].runs) // runs_per_row[0]
     width = sum(struct.unpack(">H", c.header[c.width_at:c.width_at + 2])[0] for c in columns)
     out = [head[:columns[0].width_at], struct.pack(">H", width), head[columns[0].width_at + 2:]]
-    k = 0
-    for r in range(rows):
-        for column, n in zip(columns, runs_per_row):
-            for run in column.runs[r * n:(r + 1) * n]:
-                if k:
-                    out.append(bytes((0xFF, 0xD0 + (k - 1) % 8)))
-                out.append(run)
-                k += 1
+    runs = [run for r in range(rows) for column, n in zip(columns, runs_per_row) for run in column.runs[r * n:(r + 1) * n]]
+    out.append(runs[0])
+    for k in range(1, len(runs)):  # restart markers numbered anew: RST0..7 in turn
+        out += (_RST[(k - 1) % 8], runs[k])
     out.append(_EOI)
     return b"".join(out)
 

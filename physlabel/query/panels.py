@@ -65,10 +65,8 @@ class PanelComposer:
         self.first[:, panel - SEPARATOR:] = 255
         self.dimmed = cv2.convertScaleAbs(self.whole, alpha=DIM, beta=255 * (1 - DIM) * 0.3)
         self.small_parts = _crop(self.parts, self.obj_square, panel, fill=0, interpolation=cv2.INTER_NEAREST)
-        # the part's panels (highlighted | crop), reused: only the last part's box is restored
-        self.rest = np.empty((panel, 2 * panel, 3), np.uint8)
-        self.rest[:, :panel] = self.dimmed
-        self.rest[:, panel - SEPARATOR:panel] = 255
+        # the highlighted panel, reused: only the last part's box is restored
+        self.highlighted = self._unhighlighted()
         self._dirty: tuple[int, int, int, int] | None = None  # the box the last part changed
         self._changed: tuple[int, int] | None = None  # rows (y0, y1) of the highlighted panel the current part changed
         self._thickness = max(1, panel // 150)
@@ -87,10 +85,10 @@ class PanelComposer:
     def from_rgb(cls, rgb: np.ndarray, parts: np.ndarray, **kw) -> "PanelComposer":
         return cls(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), parts, **kw)
 
-    def _fill(self, part_id: int) -> np.ndarray:
+    def _fill(self, part_id: int) -> tuple[np.ndarray, np.ndarray]:
         """The highlighted and crop panels (BGR) for one part; valid until the next call."""
         p = self.panel
-        highlighted = self.rest[:, :p]
+        highlighted = self.highlighted
         if self._dirty is not None:
             x0, y0, x1, y1 = self._dirty
             highlighted[y0:y1, x0:x1] = self.dimmed[y0:y1, x0:x1]
@@ -110,33 +108,30 @@ class PanelComposer:
             self._changed = self._dirty[1], self._dirty[3]
             highlighted[:, p - SEPARATOR:] = 255
         square = _square(_bbox(self.parts == part_id), self.parts.shape, self.margin)
-        self.rest[:, p:] = _crop(self.bgr, square, p)
-        return self.rest
+        return highlighted, _crop(self.bgr, square, p)
 
     def compose(self, part_id: int) -> np.ndarray:
         """panel x 3 panel x 3 uint8 RGB (a new array)."""
-        return cv2.cvtColor(np.hstack([self.first, self._fill(part_id)]), cv2.COLOR_BGR2RGB)
+        return cv2.cvtColor(np.hstack([self.first, *self._fill(part_id)]), cv2.COLOR_BGR2RGB)
 
     def encoded(self, part_id: int, fmt: str = "jpeg", quality: int = 90) -> tuple[bytes, str]:
         """The part's three-panel image, encoded: what the query stage sends. A JPEG of
         whole MCUs is spliced (query/jpeg_rows.py) from the first panel's runs and the
         dimmed panel's, both encoded once per view, with only the MCU rows the highlight
         changed and the crop encoded per part: the same bytes as encoding the whole canvas."""
-        rest = self._fill(part_id)
+        highlighted, crop = self._fill(part_id)
         p = self.panel
         if fmt != "jpeg" or p % MCU:
-            return _encode_bgr(np.hstack([self.first, rest]), fmt, quality)
+            return _encode_bgr(np.hstack([self.first, highlighted, crop]), fmt, quality)
         if quality not in self._first_rows:
             self._first_rows[quality] = encode_rows(self.first, p, quality), encode_rows(self._unhighlighted(), p, quality)
         first, dimmed = self._first_rows[quality]
         runs = dimmed.runs
         if self._changed is not None:
             r0, r1 = self._changed[0] // MCU, -(-self._changed[1] // MCU)
-            strip = encode_rows(np.ascontiguousarray(rest[r0 * MCU:r1 * MCU, :p]), p, quality)
-            runs = runs[:r0] + strip.runs + runs[r1:]
-        highlighted = JpegRows(header=dimmed.header, width_at=dimmed.width_at, runs=runs)
-        crop = encode_rows(np.ascontiguousarray(rest[:, p:]), p, quality)
-        return splice([first, highlighted, crop], [1, 1, 1]), "image/jpeg"
+            runs = runs[:r0] + encode_rows(highlighted[r0 * MCU:r1 * MCU], p, quality).runs + runs[r1:]
+        spliced = JpegRows(header=dimmed.header, width_at=dimmed.width_at, runs=runs)
+        return splice([first, spliced, encode_rows(crop, p, quality)], [1, 1, 1]), "image/jpeg"
 
     def _unhighlighted(self) -> np.ndarray:
         """The highlighted panel with no part highlighted: dimmed, with the separator."""
