@@ -5,8 +5,10 @@
 Builds a workspace of synthetic 512x512 objects (4 views, 5 parts each, ground-truth
 labels, JPEG views as ABO's renders) in a temporary folder, then times `rasterize` alone
 in a fresh process per size, with one thread and with --threads (default: the command's,
-the CPUs available), and reports views/s and peak RSS. Peak memory should not grow with
-the number of views.
+the CPUs available), and reports views/s and peak RSS. Each process rasterizes twice:
+views/s is the second pass (what a long run keeps up), "first pass" includes the start
+(imports, thread pool, Parquet's codecs). Peak memory should not grow with the number of
+views.
 """
 from __future__ import annotations
 
@@ -50,6 +52,8 @@ def build_source(src: Path, objects: int) -> None:
 
 
 def child(ws: str, threads: int) -> None:
+    """Two passes in one process: the first pays the start (imports, the thread pool,
+    Parquet's codecs), the second is the rate a long run keeps up."""
     import time
 
     os.environ["OMP_NUM_THREADS"] = "1"
@@ -57,14 +61,17 @@ def child(ws: str, threads: int) -> None:
     from physlabel.workspace import Workspace
 
     threads = threads or default_threads()
-    t0 = time.perf_counter()
-    report = rasterize(Workspace.open(ws), RasterizeConfig(labels="gt", shard_size=500), force=True, progress=False,
-                       threads=threads)
-    seconds = time.perf_counter() - t0
+    seconds = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        report = rasterize(Workspace.open(ws), RasterizeConfig(labels="gt", shard_size=500), force=True,
+                           progress=False, threads=threads)
+        seconds.append(time.perf_counter() - t0)
     views = sum(1 for _ in Path(ws, "objects").glob("*/views/*.gt_parts.png"))
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps({"views": views, "threads": threads, "seconds": seconds, "views_per_s": views / seconds,
-                      "peak_rss_mb": peak_mb, "done": report.counts["done"]}))
+    print(json.dumps({"views": views, "threads": threads, "seconds": seconds[1], "views_per_s": views / seconds[1],
+                      "first_pass_views_per_s": views / seconds[0], "peak_rss_mb": peak_mb,
+                      "done": report.counts["done"]}))
 
 
 def main() -> None:
@@ -88,9 +95,10 @@ def main() -> None:
                 out = subprocess.run([sys.executable, __file__, "--child", str(ws), "--threads", str(threads)],
                                      capture_output=True, text=True, check=True)
                 results.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    print(f"{'views':>6} {'threads':>7} {'seconds':>8} {'views/s':>8} {'peak RSS MB':>12}")
+    print(f"{'views':>6} {'threads':>7} {'seconds':>8} {'views/s':>8} {'first pass':>10} {'peak RSS MB':>12}")
     for r in results:
-        print(f"{r['views']:>6} {r['threads']:>7} {r['seconds']:>8.2f} {r['views_per_s']:>8.1f} {r['peak_rss_mb']:>12.1f}")
+        print(f"{r['views']:>6} {r['threads']:>7} {r['seconds']:>8.2f} {r['views_per_s']:>8.1f} "
+              f"{r['first_pass_views_per_s']:>10.1f} {r['peak_rss_mb']:>12.1f}")
     threaded = [r for r in results if r["threads"] == results[1]["threads"]]
     for r in threaded[1:]:
         print(f"peak memory ratio {r['views']}/{threaded[0]['views']} views: "

@@ -102,7 +102,11 @@ def rows(name: str, f) -> list[tuple[str, str, str, str]]:
         single = [r for r in f if r["threads"] == 1]
         first, last = threaded[0], threaded[-1]
         worst = min(r["views_per_s"] for r in threaded)
-        out = [(f"views/s at 512x512 ({first['threads']} threads, worst size)", f"{worst:.1f}", ">= 300", check(worst >= 300))]
+        out = [(f"views/s at 512x512 ({first['threads']} threads, worst size; second pass)", f"{worst:.1f}", ">= 300",
+                check(worst >= 300))]
+        if "first_pass_views_per_s" in first:
+            out.append((f"views/s of a first pass, start included ({first['views']} views, {first['threads']} threads)",
+                        f"{first['first_pass_views_per_s']:.1f}", "reported", ""))
         if single and single is not threaded:
             out.append(("views/s at 512x512 (1 thread)", f"{min(r['views_per_s'] for r in single):.1f}", "reported", ""))
         out.append((f"peak RSS ratio {last['views']}/{first['views']} views", f"{last['peak_rss_mb'] / first['peak_rss_mb']:.2f}",

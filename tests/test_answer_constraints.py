@@ -181,3 +181,16 @@ def test_a_real_vllm_server_gives_answers_that_parse(tmp_path):
     run_stage(ws, stage, progress=False)
     answers = ws.read_record("query", "obj00")["answers"]
     assert answers and all(a["status"] != "invalid" for a in answers), answers
+
+
+@pytest.mark.parametrize("dialect", ["vllm", "llamacpp", "openai", "ollama"])
+def test_the_fake_server_answers_a_composite_in_every_dialect(dialect):
+    """The benchmarks' server must see a refine call for what it is, whichever field
+    carries the constraint (a schema, vLLM's regex, llama.cpp's grammar)."""
+    schema = refine_schema(VOCAB, ["A", "B"], max_part=5, max_items=8)
+    with FakeVLMServer(models=("m",)) as server:
+        backend = HttpBackend(url=server.url, model="m", dialect=dialect, max_retries=0)
+        text = backend.complete(VLMRequest(images=[b"x"], prompt="p", schema=schema, task="refine")).text
+        part = backend.complete(VLMRequest(images=[b"x"], prompt="p", schema=part_schema(VOCAB), task="query")).text
+    assert json.loads(text) == {"corrections": []}
+    assert "material" in json.loads(part)

@@ -23,7 +23,9 @@ def default_answer(body: dict[str, Any]) -> str:
     """A valid answer for the request's schema: no corrections for a composite, else a part."""
     schema = body.get("format") or (body.get("response_format") or {}).get("schema") or \
         ((body.get("response_format") or {}).get("json_schema") or {}).get("schema") or {}
-    if "corrections" in schema.get("properties", {}):
+    # vLLM's regex and llama.cpp's grammar name the answer's keys as literals
+    pattern = (body.get("structured_outputs") or {}).get("regex") or body.get("guided_regex") or body.get("grammar") or ""
+    if "corrections" in schema.get("properties", {}) or "corrections" in pattern:
         return json.dumps({"corrections": []})
     return json.dumps({"material": "plastic", "shore_scale": "D", "shore_min": 60, "shore_max": 70, "confidence": 0.9})
 
