@@ -138,6 +138,22 @@ def read_label_png(path: str | Path, *, data: bytes | None = None, stored_dtype:
     return img if stored_dtype else img.astype(np.int32)
 
 
+def ids_in(ids: np.ndarray, mask: np.ndarray | None = None) -> list[int]:
+    """The distinct values of a non-negative integer id map (where `mask`), ascending: a
+    histogram pass, where np.unique sorts or hashes every pixel (about 10 ms on a 512 x 512
+    int32 map on this project's machine, against under 1 ms)."""
+    if mask is not None and mask.dtype != np.uint8:
+        mask = mask.view(np.uint8) if mask.dtype == bool else (mask > 0).view(np.uint8)
+    if ids.dtype == np.uint8:
+        counts = cv2.calcHist([ids], [0], mask, [256], [0, 256]).ravel()
+    else:
+        flat = ids.ravel() if mask is None else ids[mask > 0]
+        if flat.size and int(flat.min()) < 0:
+            raise ValueError("id maps hold no negative ids")
+        counts = np.bincount(flat)
+    return [int(i) for i in np.flatnonzero(counts)]
+
+
 # Id maps are piecewise constant: run-length deflate on unfiltered rows is 4x faster to
 # write and 15x faster to read than the default filters, and smaller (benchmarks/bench_rasterize.py).
 _LABEL_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,

@@ -13,7 +13,7 @@ import numpy as np
 from physlabel.errors import ItemError, UserError
 from physlabel.fsutil import atomic_write_bytes, atomic_path, printable, read_inside
 from physlabel.holdout import split_of
-from physlabel.imageio import load_depth, load_image, load_mask, read_label_png, write_label_png
+from physlabel.imageio import ids_in, load_depth, load_image, load_mask, read_label_png, write_label_png
 from physlabel.material_table import MaterialTable
 from physlabel.shards import SPLITS
 from physlabel.workspace import Workspace, check_id
@@ -158,10 +158,10 @@ def _ingest_view(ws: Workspace, obj: SourceObject, view: SourceView, gt_ids: set
                 np.save(f, depth, allow_pickle=False)
         entry["depth"] = f"views/{view.name}.depth.npy"
     if view.gt_parts is not None:
-        parts = read_label_png(view.gt_parts, data=read(view.gt_parts))
+        parts = read_label_png(view.gt_parts, data=read(view.gt_parts), stored_dtype=True)
         if (parts.shape[1], parts.shape[0]) != size:
             raise ItemError(f"view {view.name}: ground-truth part map is {parts.shape[1]}x{parts.shape[0]}, image is {size[0]}x{size[1]}")
-        unknown = set(np.unique(parts).tolist()) - {0} - (gt_ids or set())
+        unknown = set(ids_in(parts)) - {0} - (gt_ids or set())
         if unknown:
             raise ItemError(f"view {view.name}: part ids {sorted(unknown)[:5]} are not in gt/parts.json")
         atomic_write_bytes(folder / f"{view.name}.gt_parts.png", write_label_png(parts))

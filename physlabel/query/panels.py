@@ -10,6 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from physlabel.imageio import ids_in
 from physlabel.query.jpeg_rows import MCU, JpegRows, encode_rows, splice
 
 DIM = 0.35  # brightness kept by the other parts in the highlighted panel
@@ -75,11 +76,7 @@ class PanelComposer:
 
     def part_ids(self) -> list[int]:
         """The ids (> 0) present in the view, ascending."""
-        if self.parts.dtype == np.uint8:  # one histogram pass, no int64 copy
-            counts = cv2.calcHist([self.parts], [0], None, [256], [0, 256]).ravel()
-        else:
-            counts = np.bincount(self.parts.ravel())
-        return [int(i) for i in np.flatnonzero(counts[1:]) + 1]
+        return [i for i in ids_in(self.parts) if i > 0]
 
     @classmethod
     def from_rgb(cls, rgb: np.ndarray, parts: np.ndarray, **kw) -> "PanelComposer":
