@@ -506,3 +506,34 @@ def test_fragments_join_only_a_neighbour_that_costs_little():
     rep = graph.absorb_small(min_pixels=20, max_cost=3 * 10.0)
     assert rep[2] == rep[1] != rep[3]
     assert cfg.fragment_area > 0 and cfg.fragment_cost * cfg.threshold < 100  # the pass is on by default
+
+
+def test_classical_groups_alike_fragments_whatever_their_shapes():
+    """The two visible arcs of a saucer on either side of a pot: one part of one look, in
+    two small pieces of different shapes (a block and a thin strip: the shape tests of
+    repeated pieces keep them apart); a small piece of another colour stays its own part."""
+    from physlabel.segment.classical import ClassicalConfig, segment_classical
+
+    rng = np.random.default_rng(0)
+    rgb = np.full((128, 128, 3), 245, np.uint8)
+    gt = np.zeros((128, 128), np.int32)
+    rgb[20:100, 30:100] = (200, 60, 50)  # the pot
+    gt[20:100, 30:100] = 1
+    rgb[88:98, 22:30] = (40, 90, 160)  # saucer, left: a block
+    gt[88:98, 22:30] = 2
+    rgb[70:98, 100:103] = (40, 90, 160)  # saucer, right: a strip
+    gt[70:98, 100:103] = 2
+    rgb[30:40, 22:30] = (60, 160, 60)  # a small green knob
+    gt[30:40, 22:30] = 3
+    rgb = np.clip(rgb.astype(np.int16) + rng.integers(-3, 4, rgb.shape), 0, 255).astype(np.uint8)
+    fg = gt > 0
+    assert all(n < 0.02 * fg.sum() for n in (80, 84, (gt == 3).sum()))  # each piece a fragment
+    post = PostConfig().for_backend("classical")
+    raw, scores = segment_classical(rgb, fg, None)
+    parts, _ = clean_part_map(raw, fg, post, scores)
+    left, right, knob, pot = parts[93, 26], parts[84, 101], parts[35, 26], parts[60, 60]
+    assert left == right and len({left, knob, pot}) == 3
+    # without the fragment rule (fragment_area 0) the shapes keep the arcs apart
+    raw, scores = segment_classical(rgb, fg, None, ClassicalConfig(fragment_area=0))
+    parts, _ = clean_part_map(raw, fg, post, scores)
+    assert parts[93, 26] != parts[84, 101]

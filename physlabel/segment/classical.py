@@ -25,7 +25,8 @@
    (fragment_area) whose cheapest neighbour costs at most fragment_cost x the threshold
    (the pieces highlights, shadows and shading bands cut off a part in photos, while a
    small part of its own colour or behind a crease stays); then regions that do not touch
-   but look alike and have alike shapes (four legs) are grouped into one part.
+   but look alike and have alike shapes (four legs) are grouped into one part, and so are
+   alike fragments (both below fragment_area) whatever their shapes.
 The raw labels then go through the shared post-processing (postprocess.py).
 """
 from __future__ import annotations
@@ -371,6 +372,12 @@ class _Graph:
               & (np.abs(np.log(width[a] / width[b])) <= np.log(cfg.group_shape_ratio)))
         dth = np.abs(np.angle(np.exp(2j * (theta[a] - theta[b])))) / 2  # 0..pi/2
         ok &= (np.minimum(elong[a], elong[b]) < 2) | (dth <= np.radians(cfg.group_angle_deg))
+        # fragments (both below fragment_area) that look alike group whatever their shapes:
+        # the arcs of a ring cut apart by an occluding part (a planter's saucer), a part's
+        # shaded pieces; a small part of its own look differs in colour or texture
+        tiny = (area[a] <= cfg.fragment_area * total) & (area[b] <= cfg.fragment_area * total)
+        ok |= tiny & (np.linalg.norm(mean[a] - mean[b], axis=1) <= cfg.group_colour) \
+            & (np.abs(std[a] - std[b]) <= cfg.group_texture)
         adj = set(zip(np.minimum(u, v).tolist(), np.maximum(u, v).tolist()))
         parent = {int(x): int(x) for x in r}
 
