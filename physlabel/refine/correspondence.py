@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from physlabel.imageio import ids_in
+
 SAMPLES_PER_PART = 1500
 DEPTH_TOLERANCE = 0.03  # relative: reprojected depth within 3 % of the other view's depth
 MIN_OVERLAP = 0.25  # geometric edges weaker than this (in the stronger direction) are no evidence
@@ -48,13 +50,40 @@ class ViewParts:
     depth: np.ndarray | None = None  # metres, 0 = unknown
     K: np.ndarray | None = None
     c2w: np.ndarray | None = None
+    _ids: list[int] | None = field(default=None, init=False, repr=False, compare=False)
+    _depth_pixels: dict | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def has_geometry(self) -> bool:
         return self.depth is not None and self.K is not None and self.c2w is not None
 
     def part_ids(self) -> list[int]:
-        return [int(p) for p in np.flatnonzero(np.bincount(self.parts.ravel())) if p > 0]
+        if self._ids is None:  # the maps do not change: counted once, not per pass and pair
+            self._ids = [p for p in ids_in(self.parts) if p > 0]
+        return self._ids
+
+    def depth_pixels(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """Per part with depth somewhere, (ys, xs) of its pixels with depth, in row-major
+        order (what np.nonzero of the part's mask gives), kept."""
+        if self._depth_pixels is None:
+            width = self.parts.shape[1]
+            self._depth_pixels = {p: divmod(flat, width) for p, flat in
+                                  _by_part(self.parts, (self.parts > 0) & (self.depth > 0)).items()}
+        return self._depth_pixels
+
+
+def _by_part(parts: np.ndarray, where: np.ndarray) -> dict[int, np.ndarray]:
+    """Per part id, the flat indices of its pixels where `where`, row-major: one stable sort
+    for all parts instead of one full-image mask per part."""
+    flat = np.flatnonzero(where)
+    labels = parts.ravel()[flat]
+    order = np.argsort(labels, kind="stable")  # stable: row-major within a part
+    flat, labels = flat[order], labels[order]
+    if not len(labels):
+        return {}
+    starts = np.flatnonzero(np.r_[True, labels[1:] != labels[:-1]])
+    ends = np.r_[starts[1:], len(labels)]
+    return {int(labels[a]): flat[a:b] for a, b in zip(starts, ends)}
 
 
 @dataclass
@@ -71,10 +100,11 @@ def _world_samples(view: ViewParts, rng: np.random.Generator) -> dict[int, np.nd
     """Per part, up to SAMPLES_PER_PART of its pixels with depth, unprojected (3 x N, world)."""
     out = {}
     Kinv = np.linalg.inv(view.K)
+    pixels = view.depth_pixels()
     for p in view.part_ids():
-        ys, xs = np.nonzero((view.parts == p) & (view.depth > 0))
-        if ys.size == 0:
+        if p not in pixels:
             continue
+        ys, xs = pixels[p]
         if ys.size > SAMPLES_PER_PART:
             pick = rng.choice(ys.size, SAMPLES_PER_PART, replace=False)
             ys, xs = ys[pick], xs[pick]
@@ -224,12 +254,12 @@ def _colours(views: list[ViewParts]) -> dict[tuple[str, int], np.ndarray]:
     median Lab a, b."""
     out = {}
     for v in views:
-        lab = cv2.cvtColor(v.rgb, cv2.COLOR_RGB2LAB)
-        rgb = v.rgb.astype(np.float64) + 1.0
-        chroma = rgb / rgb.sum(axis=2, keepdims=True)
-        for p in v.part_ids():
-            m = v.parts == p
-            out[(v.name, p)] = np.concatenate([np.median(chroma[m], axis=0), np.median(lab[m][:, 1:], axis=0)])
+        lab = cv2.cvtColor(v.rgb, cv2.COLOR_RGB2LAB).reshape(-1, 3)
+        rgb = v.rgb.reshape(-1, 3)
+        for p, flat in _by_part(v.parts, v.parts > 0).items():  # a median needs the values, not their order
+            part = rgb[flat].astype(np.float64) + 1.0
+            chroma = part / part.sum(axis=1, keepdims=True)
+            out[(v.name, p)] = np.concatenate([np.median(chroma, axis=0), np.median(lab[flat][:, 1:], axis=0)])
     return out
 
 
