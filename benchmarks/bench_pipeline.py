@@ -4,8 +4,9 @@
                                         [--delay 0.1] [--concurrency 64] [--workers N]
 
 Runs the commands a user runs, each as its own process, on a `physlabel synth` corpus:
-ingest -> segment (classical, --workers processes) -> query over HTTP -> refine over
-HTTP -> rasterize, against the loopback mock server (physlabel.vlm.fake_server, its own
+ingest -> segment (classical, --workers processes) -> query over HTTP (panels in worker
+processes) -> refine over HTTP (--workers processes, the requests in flight shared out
+among them) -> rasterize, against the loopback mock server (physlabel.vlm.fake_server, its own
 process, answering every request after --delay s, as a GPU server under load would).
 Prints seconds, share of the time and objects/hour per stage, objects/hour for the whole
 run, and the query stage's parts/s: what docs/scale.md turns into client machines per
@@ -30,7 +31,7 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--delay", type=float, default=0.1, help="the server's answer time, seconds")
     ap.add_argument("--concurrency", type=int, default=64, help="requests in flight (query and refine)")
-    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="segment worker processes")
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="segment and refine worker processes")
     ap.add_argument("--json-out", default=None, help="also write the figures as JSON (benchmarks/run_all.py)")
     args = ap.parse_args()
 
@@ -43,12 +44,14 @@ def main() -> None:
                                    "--model", "bench"], stdout=subprocess.PIPE, text=True)
         try:
             url = server.stdout.readline().strip()
-            http = ["--backend", "http", "--url", url, "--model", "bench", "--dialect", "vllm",
-                    "--concurrency", str(args.concurrency)]
+            http = ["--backend", "http", "--url", url, "--model", "bench", "--dialect", "vllm"]
+            # refine's correspondence is CPU work: one process per worker, the requests in
+            # flight shared out among them (query builds its panels in worker processes)
+            per_worker = str(max(1, args.concurrency // args.workers))
             stages = {"ingest": ["ingest", src, ws, "-q"],
                       "segment": ["segment", ws, "--workers", str(args.workers), "-q"],
-                      "query": ["query", ws, *http, "-q"],
-                      "refine": ["refine", ws, *http, "-q"],
+                      "query": ["query", ws, *http, "--concurrency", str(args.concurrency), "-q"],
+                      "refine": ["refine", ws, *http, "--workers", str(args.workers), "--concurrency", per_worker, "-q"],
                       "rasterize": ["rasterize", ws, "-q"]}
             seconds = {}
             for name, command in stages.items():
