@@ -7,7 +7,9 @@
    floor plane is fitted robustly and removed, what is left is cut along depth jumps, and
    the piece that best fills the image centre, with the pieces touching it in 3-D, is
    the object (other objects on the floor stand apart; a piece in front of it is an
-   occluder when it stands on the floor itself or lies far in front);
+   occluder when it stands on the floor itself or lies far in front; one behind it that
+   stands on the floor is another object unless it stands under the object's footprint
+   on the floor, as a table's rear legs do);
 3. a light, near-uniform (possibly graded) backdrop: its colour is fitted per channel as a
    plane a + b x + c y to the image border (robustly, two passes), pixels far from it in
    Lab are object candidates, backdrop-like regions connected to the border are
