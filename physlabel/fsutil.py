@@ -122,9 +122,7 @@ def _plain_below(root_resolved: str, relative: str) -> str | None:
         path = os.path.join(path, name)
         try:
             mode = os.lstat(path).st_mode
-        except FileNotFoundError:
-            return None  # realpath names what is missing the way the callers expect
-        except OSError:
+        except OSError:  # missing or unreadable: realpath names it the way the callers expect
             return None
         if stat.S_ISLNK(mode):
             return None

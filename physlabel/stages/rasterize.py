@@ -27,6 +27,7 @@ from tqdm import tqdm
 from physlabel import __version__
 from physlabel.errors import ItemError, UserError
 from physlabel.fsutil import atomic_write_json, read_json
+from physlabel.imageio import ids_in
 from physlabel.labels import (LABEL_SOURCES, PartLabel, part_labels, resolve_source, upstream_stages, usable_label_count,
                               view_part_map)
 from physlabel.holdout import shard_metadata, workspace_holdout
@@ -92,10 +93,12 @@ def paint_view(fg: np.ndarray, parts: np.ndarray, labels: dict[int, PartLabel],
     small = parts.dtype == np.uint8 or parts.min(initial=0) >= 0 and top < 256
     parts_u8 = parts.astype(np.uint8, copy=False) if small else None
     fg_u8 = fg.view(np.uint8) if fg.dtype == bool else (fg > 0).view(np.uint8)
-    ids, orphans = _parts_in(fg_u8, parts, parts_u8)
+    # the ids in the foreground; 0 among them: foreground pixels in no part (orphans)
+    ids = ids_in(parts_u8 if small else np.clip(parts, 0, None), fg_u8)
+    orphans = bool(ids) and ids[0] == 0
     palette = [PaletteEntry()]  # 0 = background
     lut = np.zeros(256 if small else top + 1, dtype=np.int32)
-    for pid in ids:
+    for pid in ids[1:] if orphans else ids:
         label = labels.get(pid)
         if label is not None and label.material in physics.table.by_name:
             palette.append(physics.entry(label, pid))
@@ -115,16 +118,6 @@ def paint_view(fg: np.ndarray, parts: np.ndarray, labels: dict[int, PartLabel],
         index[fg & (parts <= 0)] = len(palette) - 1
     index[fg_u8 == 0] = 0
     return index, palette
-
-
-def _parts_in(fg_u8: np.ndarray, parts: np.ndarray, parts_u8: np.ndarray | None) -> tuple[list[int], int]:
-    """Ids (> 0) of the parts with a pixel in the foreground, ascending, and the number of
-    foreground pixels in no part."""
-    if parts_u8 is not None:  # a masked histogram: one pass, no copy of the selected pixels
-        hist = cv2.calcHist([parts_u8], [0], fg_u8, [256], [0, 256]).ravel()
-        return [int(i) for i in np.flatnonzero(hist[1:]) + 1], int(hist[0])
-    inside = parts[fg_u8 > 0]
-    return [int(i) for i in np.unique(inside[inside > 0])], int((inside <= 0).sum())
 
 
 def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCache,
