@@ -96,17 +96,26 @@ def _escapes(root_resolved: str, resolved: str) -> bool:
     return resolved != root_resolved and not resolved.startswith(root_resolved.rstrip(os.sep) + os.sep)
 
 
-def safe_join(root: str | Path, relative: str) -> Path:
-    """`root/relative`, refusing anything that resolves outside `root` (.., absolute, symlinks)."""
+def safe_join(root: str | Path, relative: str, *, root_resolved: str | None = None) -> Path:
+    """`root/relative`, refusing anything that resolves outside `root` (.., absolute, symlinks).
+    `root_resolved`: root with its links resolved, when the caller already knows it (a
+    workspace resolves its object folders below its own resolved root instead of from /)."""
     if not isinstance(relative, str) or not relative or "\x00" in relative:
         raise ItemError(f"invalid path {relative!r}")
     if os.path.isabs(relative):
         raise ItemError(f"path {relative!r} is absolute; paths must stay inside {root}")
-    root_resolved = os.path.realpath(root)
-    resolved = _plain_below(root_resolved, relative) or _realpath(os.path.join(root_resolved, relative), relative)
+    if root_resolved is None:
+        root_resolved = os.path.realpath(root)
+    resolved = resolve_below(root_resolved, relative)
     if _escapes(root_resolved, resolved):
         raise ItemError(f"path {relative!r} escapes its folder {root}")
     return Path(resolved)
+
+
+def resolve_below(root_resolved: str, relative: str) -> str:
+    """root_resolved/relative with its links resolved (an lstat per component below the
+    root when none is a link; realpath otherwise). No containment check: see safe_join."""
+    return _plain_below(root_resolved, relative) or _realpath(os.path.join(root_resolved, relative), relative)
 
 
 def _plain_below(root_resolved: str, relative: str) -> str | None:

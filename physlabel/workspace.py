@@ -18,6 +18,7 @@ Layout details: docs/workspace.md.
 from __future__ import annotations
 
 import hashlib
+import os
 import re
 import time
 from dataclasses import dataclass
@@ -26,7 +27,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from physlabel.errors import ItemError, UserError
-from physlabel.fsutil import atomic_write_json, atomic_write_text, read_json, safe_join
+from physlabel.fsutil import atomic_write_json, atomic_write_text, read_json, resolve_below, safe_join
 from physlabel.material_table import MaterialTable, load_table, table_to_toml
 
 FORMAT_VERSION = 1
@@ -108,9 +109,16 @@ class Workspace:
     def object_record(self, object_id: str) -> dict[str, Any]:
         return read_json(self.object_dir(object_id) / "object.json")
 
+    @cached_property
+    def resolved_root(self) -> str:
+        """The workspace folder with its links resolved (once: stages resolve thousands of
+        files below it)."""
+        return os.path.realpath(self.root)
+
     def object_file(self, object_id: str, relative: str) -> Path:
         """A file named in a record, resolved inside the object's folder."""
-        return safe_join(self.object_dir(object_id), relative)
+        folder = self.object_dir(object_id)
+        return safe_join(folder, relative, root_resolved=resolve_below(self.resolved_root, f"objects/{folder.name}"))
 
     # --- stage records -------------------------------------------------------------------
     def record_path(self, stage: str, object_id: str) -> Path:
