@@ -100,29 +100,54 @@ def _source_labels(ws: Workspace, object_id: str, source: str) -> dict[tuple[str
     raise ValueError(f"unknown label source {source!r}")
 
 
+@dataclass(frozen=True)
+class StoredPartMap:
+    """One view's foreground and part ids as stored (uint8 or uint16), with the part map
+    file's bytes (rasterize reuses them when the index map is the part map itself)."""
+    fg: np.ndarray
+    parts: np.ndarray
+    png: bytes
+
+
 def view_part_map(ws: Workspace, object_id: str, view: dict[str, Any], source: str, *,
                   stored_dtype: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """(foreground bool HxW, part ids HxW, 0 = no part) for one view entry; ids as int32,
     or as stored (uint8 or uint16) with `stored_dtype`."""
+    stored = read_part_map(ws, object_id, view, source)
+    return stored.fg, stored.parts if stored_dtype else stored.parts.astype(np.int32)
+
+
+def read_part_map(ws: Workspace, object_id: str, view: dict[str, Any], source: str) -> StoredPartMap:
+    """view_part_map's maps as stored, with the part map file's bytes."""
     size = (view["width"], view["height"])
     if source == "gt":
         if not view.get("gt_parts"):
             raise ItemError(f"view {view['name']} has no ground-truth part map")
-        parts = read_label_png(ws.object_file(object_id, view["gt_parts"]), stored_dtype=stored_dtype)
+        png = _read_bytes(ws.object_file(object_id, view["gt_parts"]))
+        parts = read_label_png(view["gt_parts"], data=png, stored_dtype=True)
         fg = parts > 0
         if view.get("mask"):
             fg |= load_mask(ws.object_file(object_id, view["mask"]), size)
-        return fg, parts
+        return StoredPartMap(fg, parts, png)
     seg = ws.read_record("segment", object_id)
     entry = (seg or {}).get("views", {}).get(view["name"])
     if not entry or entry.get("status") != "ok":
         reason = (entry or {}).get("reason", "not segmented")
         raise ItemError(f"view {view['name']} has no part map ({reason})")
-    parts = read_label_png(ws.object_file(object_id, entry["parts"]), stored_dtype=stored_dtype)
+    png = _read_bytes(ws.object_file(object_id, entry["parts"]))
+    parts = read_label_png(entry["parts"], data=png, stored_dtype=True)
     if (parts.shape[1], parts.shape[0]) != size:
         raise ItemError(f"view {view['name']}: part map size differs from the image")
     fg = load_mask(ws.object_file(object_id, entry["foreground"]), size) if entry.get("foreground") else parts > 0
-    return fg | (parts > 0), parts
+    return StoredPartMap(fg | (parts > 0), parts, png)
+
+
+def _read_bytes(path) -> bytes:
+    """The file's bytes; b"" when it is missing or unreadable (read_label_png then names it)."""
+    try:
+        return path.read_bytes()
+    except OSError:
+        return b""
 
 
 def majority_gt_material(gt: np.ndarray, pred: np.ndarray, gt_material: dict[int, str]) -> dict[int, str]:

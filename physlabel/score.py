@@ -160,7 +160,7 @@ def score_maps(ws: Workspace) -> dict[str, Any] | None:
         if view is None or not view.get("gt_parts"):
             continue
         fg, parts = view_part_map(ws, object_id, view, "gt")
-        index, palette = paint_view(fg, parts, {p: l for (v, p), l in gt_labels.items() if v == view["name"]}, physics)
+        index, palette, _ = paint_view(fg, parts, {p: l for (v, p), l in gt_labels.items() if v == view["name"]}, physics)
         pred = decode_row(row, with_image=False)
         truth_valid = index > 0
         both = truth_valid & pred["valid"]

@@ -143,16 +143,19 @@ class PaletteEntry:
 
 def make_row(*, object_id: str, view: str, split: str, image_bytes: bytes, image_name: str,
              index: np.ndarray, palette: Sequence[PaletteEntry], K: np.ndarray | None = None,
-             c2w: np.ndarray | None = None, mass_kg: float | None = None, color: bool = False) -> dict[str, Any]:
+             c2w: np.ndarray | None = None, mass_kg: float | None = None, color: bool = False,
+             index_png: bytes | None = None) -> dict[str, Any]:
     """One shard row. `index` is H x W of palette indices, 0 = background; `color` adds
-    `label_color` (the labels in material colours)."""
+    `label_color` (the labels in material colours); `index_png`: the index map already
+    encoded (a PNG that decodes to `index`), else write_label_png encodes it."""
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, not {split!r}")
     h, w = index.shape
     row: dict[str, Any] = {
         "image": {"bytes": image_bytes, "path": image_name},
         "object_id": object_id, "view": view, "split": split, "width": w, "height": h,
-        "label_index": {"bytes": write_label_png(index), "path": f"{object_id}/{view}_index.png"},
+        "label_index": {"bytes": write_label_png(index) if index_png is None else index_png,
+                        "path": f"{object_id}/{view}_index.png"},
         "part_id": [e.part_id for e in palette],
         "material_id": [e.material_id for e in palette],
         "material": [e.material for e in palette],

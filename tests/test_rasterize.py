@@ -172,3 +172,56 @@ def test_shards_are_the_same_bytes_whatever_the_thread_count(tmp_path):
         assert report.counts["done"] == 8
         files[threads] = {p.name: p.read_bytes() for p in shard_files(ws.root / "shards" / "data")}
     assert files[1] == files[3] and len(files[1]) >= 2
+
+
+def _reference_index(fg, parts):
+    """Palette positions the slow way: ids in the foreground ascending, then one entry for
+    foreground pixels without a part; background 0."""
+    ids = sorted(int(i) for i in np.unique(parts[fg]) if i > 0)
+    index = np.zeros(parts.shape, np.int64)
+    for k, pid in enumerate(ids, 1):
+        index[fg & (parts == pid)] = k
+    index[fg & (parts <= 0)] = len(ids) + 1
+    return index, ids
+
+
+@pytest.mark.parametrize("case", range(40))
+def test_paint_view_index_and_whether_it_is_the_part_map(case):
+    from physlabel.material_table import load_table
+    from physlabel.stages.rasterize import PhysicsCache, paint_view
+
+    rng = np.random.default_rng(case)
+    dtype = [np.uint8, np.uint16, np.int32][case % 3]
+    k = int(rng.integers(1, 6))
+    ids = np.arange(1, k + 1) if case % 4 else rng.choice(np.arange(1, 40), k, replace=False)
+    parts = rng.choice(np.concatenate([[0], ids]), (24, 32)).astype(dtype)
+    fg = parts > 0
+    if case % 5 == 1:  # foreground without a part (orphans)
+        fg |= rng.random(fg.shape) < 0.1
+    if case % 5 == 2:  # parts outside the foreground
+        fg &= rng.random(fg.shape) < 0.9
+    index, palette, is_part_map = paint_view(fg, parts, {}, PhysicsCache(load_table(), "report"))
+    ref, ref_ids = _reference_index(fg, parts)
+    assert np.array_equal(index.astype(np.int64), ref)
+    assert [e.part_id for e in palette[1:len(ref_ids) + 1]] == ref_ids
+    assert is_part_map == bool(np.array_equal(ref, parts.astype(np.int64)))
+
+
+def test_index_png_reused_from_the_stored_part_map_is_what_encoding_gives(tmp_path, monkeypatch):
+    import physlabel.stages.rasterize as rast
+
+    ws = _workspace(tmp_path, n=3, views=2)
+    for o in ws.object_ids():
+        f.label_records(ws, o, {1: "wood", 2: None})
+    shards = {}
+    for reuse in (True, False):
+        if not reuse:
+            monkeypatch.setattr(rast, "_plain_8bit_png", lambda data: False)
+        rasterize(ws, force=True, progress=False, threads=1)
+        shards[reuse] = {p.name: p.read_bytes() for p in shard_files(ws.root / "shards" / "data")}
+    assert shards[True] == shards[False]
+    stored = {(o, v["name"]): ws.object_file(o, v["gt_parts"]).read_bytes()
+              for o in ws.object_ids() for v in ws.object_record(o)["views"]}
+    # the factories' maps are parts 1..k covering the foreground: every index PNG is the stored file
+    rows = _rows(ws)
+    assert len(rows) == 6 and all(row["label_index"]["bytes"] == stored[(row["object_id"], row["view"])] for row in rows)

@@ -28,8 +28,8 @@ from physlabel import __version__
 from physlabel.errors import ItemError, UserError
 from physlabel.fsutil import atomic_write_json, read_json
 from physlabel.imageio import ids_in
-from physlabel.labels import (LABEL_SOURCES, PartLabel, part_labels, resolve_source, upstream_stages, usable_label_count,
-                              view_part_map)
+from physlabel.labels import (LABEL_SOURCES, PartLabel, part_labels, read_part_map, resolve_source, upstream_stages,
+                              usable_label_count)
 from physlabel.holdout import shard_metadata, workspace_holdout
 from physlabel.material_table import MaterialTable
 from physlabel.physics import YOUNGS_MODES, part_physics
@@ -87,8 +87,11 @@ class PhysicsCache:
 
 
 def paint_view(fg: np.ndarray, parts: np.ndarray, labels: dict[int, PartLabel],
-               physics: PhysicsCache) -> tuple[np.ndarray, list[PaletteEntry]]:
-    """Palette index map and palette for one view. Unlabelled parts get NaN entries."""
+               physics: PhysicsCache) -> tuple[np.ndarray, list[PaletteEntry], bool]:
+    """Palette index map and palette for one view, and whether the index map is the part
+    map itself (parts 1..k all in the foreground, none outside it, no foreground pixel
+    without a part: the common case, whose index map needs no painting or encoding).
+    Unlabelled parts get NaN entries."""
     top = int(parts.max(initial=0))
     small = parts.dtype == np.uint8 or parts.min(initial=0) >= 0 and top < 256
     parts_u8 = parts.astype(np.uint8, copy=False) if small else None
@@ -109,15 +112,25 @@ def paint_view(fg: np.ndarray, parts: np.ndarray, labels: dict[int, PartLabel],
         palette.append(PaletteEntry())
     if small and len(palette) <= 256:  # the common case: OpenCV passes over uint8 maps
         # part 0 and everything outside the foreground look up index 0
-        index = cv2.LUT(cv2.bitwise_and(parts_u8, parts_u8, mask=fg_u8), lut.astype(np.uint8))
+        masked = cv2.bitwise_and(parts_u8, parts_u8, mask=fg_u8)
+        if not orphans and ids == list(range(1, len(ids) + 1)) and cv2.countNonZero(masked) == cv2.countNonZero(parts_u8):
+            return parts_u8, palette, True  # entry i is part i: the index map is the part map
+        index = cv2.LUT(masked, lut.astype(np.uint8))
         if orphans:
             index[(parts_u8 == 0) & (fg_u8 > 0)] = len(palette) - 1
-        return index, palette
+        return index, palette, False
     index = lut[np.clip(parts, 0, None)]
     if orphans:
         index[fg & (parts <= 0)] = len(palette) - 1
     index[fg_u8 == 0] = 0
-    return index, palette
+    return index, palette, False
+
+
+def _plain_8bit_png(data: bytes) -> bool:
+    """True for a non-interlaced 8-bit greyscale PNG (IHDR): every reader decodes its bytes to
+    the same uint8 values, as write_label_png writes the maps of ingest and segment."""
+    return (len(data) > 29 and data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR"
+            and data[24] == 8 and data[25] == 0 and data[28] == 0)
 
 
 def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCache,
@@ -127,17 +140,21 @@ def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCac
     rows, skipped = [], []
     for view in record["views"]:
         try:
-            fg, parts = view_part_map(ws, object_id, view, source, stored_dtype=True)
+            stored = read_part_map(ws, object_id, view, source)
         except ItemError as exc:  # e.g. a view the segmenter could not split: the others go on
             skipped.append(str(exc))
             continue
         view_labels = {pid: lab for (v, pid), lab in labels.items() if v == view["name"]}
-        index, palette = paint_view(fg, parts, view_labels, physics)
+        index, palette, is_part_map = paint_view(stored.fg, stored.parts, view_labels, physics)
+        # the stored uint8 map's PNG is the index PNG when the two maps are one (about a
+        # fifth of a view's cost saved); write_label_png writes it otherwise
+        reuse = is_part_map and stored.parts.dtype == np.uint8 and _plain_8bit_png(stored.png)
         image_path = ws.object_file(object_id, view["image"])
         rows.append(make_row(
             object_id=object_id, view=view["name"], split=record["split"], image_bytes=image_path.read_bytes(),
             image_name=f"{object_id}/{image_path.name}", index=index, palette=palette,
-            K=view.get("K"), c2w=view.get("c2w"), mass_kg=record.get("mass_kg"), color=color))
+            K=view.get("K"), c2w=view.get("c2w"), mass_kg=record.get("mass_kg"), color=color,
+            index_png=stored.png if reuse else None))
     if not rows:
         raise ItemError(f"no view can be rasterized ({skipped[0] if skipped else 'no views'})")
     return rows
