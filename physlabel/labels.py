@@ -118,7 +118,9 @@ def view_part_map(ws: Workspace, object_id: str, view: dict[str, Any], source: s
 
 
 def read_part_map(ws: Workspace, object_id: str, view: dict[str, Any], source: str) -> StoredPartMap:
-    """view_part_map's maps as stored, with the part map file's bytes."""
+    """view_part_map's maps as stored, with the part map file's bytes. The foreground file
+    is read only where the record says it reaches beyond the parts (`gt_covers_mask` from
+    ingest, `parts_cover_foreground` from segment: each a PNG decode a view saved)."""
     size = (view["width"], view["height"])
     if source == "gt":
         if not view.get("gt_parts"):
@@ -126,7 +128,7 @@ def read_part_map(ws: Workspace, object_id: str, view: dict[str, Any], source: s
         png = _read_bytes(ws.object_file(object_id, view["gt_parts"]))
         parts = read_label_png(view["gt_parts"], data=png, stored_dtype=True)
         fg = parts > 0
-        if view.get("mask"):
+        if view.get("mask") and not view.get("gt_covers_mask"):  # ingest found mask pixels outside every part
             fg |= load_mask(ws.object_file(object_id, view["mask"]), size)
         return StoredPartMap(fg, parts, png)
     seg = ws.read_record("segment", object_id)
@@ -138,8 +140,9 @@ def read_part_map(ws: Workspace, object_id: str, view: dict[str, Any], source: s
     parts = read_label_png(entry["parts"], data=png, stored_dtype=True)
     if (parts.shape[1], parts.shape[0]) != size:
         raise ItemError(f"view {view['name']}: part map size differs from the image")
-    fg = load_mask(ws.object_file(object_id, entry["foreground"]), size) if entry.get("foreground") else parts > 0
-    return StoredPartMap(fg | (parts > 0), parts, png)
+    if entry.get("foreground") and not entry.get("parts_cover_foreground"):
+        return StoredPartMap(load_mask(ws.object_file(object_id, entry["foreground"]), size) | (parts > 0), parts, png)
+    return StoredPartMap(parts > 0, parts, png)  # segment found every foreground pixel in a part
 
 
 def _read_bytes(path) -> bytes:

@@ -257,3 +257,32 @@ def test_cache_shared_by_processes(tmp_path):
     with ProcessPoolExecutor(4, mp_context=multiprocessing.get_context("spawn")) as pool:
         assert sorted(pool.map(_fill_cache, [(path, w) for w in range(4)])) == [0, 1, 2, 3]
     assert len(CallCache(path)) == 600
+
+
+def test_panels_read_the_foreground_file_only_where_it_reaches_beyond_the_parts(tmp_path):
+    import cv2
+
+    from physlabel.fsutil import atomic_write_bytes
+    from physlabel.imageio import write_label_png
+    from physlabel.query.stage import PanelJob, view_panels
+
+    f.folder_object(tmp_path / "src", "obj", views=1)
+    ingest(tmp_path / "src", tmp_path / "ws", progress=False)
+    ws = Workspace.open(tmp_path / "ws")
+    f.segment_record(ws, "obj")
+    view = ws.object_record("obj")["views"][0]
+    seg = ws.read_record("segment", "obj")["views"][view["name"]]
+    parts = f.part_map(0)
+
+    def panels(entry, fg):
+        atomic_write_bytes(ws.object_dir("obj") / "segment" / "000.fg.png", write_label_png(fg.astype(np.uint8) * 255))
+        items, failure = view_panels(PanelJob(str(ws.root), "obj", view, {**seg, **entry}, 64, "jpeg", False, False))
+        assert failure is None
+        return [bytes(data) for _, data, _, _ in items]
+
+    exact = panels({"foreground": "segment/000.fg.png"}, parts > 0)
+    wider = cv2.dilate((parts > 0).astype(np.uint8), np.ones((15, 15), np.uint8)) > 0
+    # a foreground beyond the parts frames the whole-object panel wider: the file is read
+    assert panels({"foreground": "segment/000.fg.png"}, wider) != exact
+    # where segment recorded that the parts cover it, the file is not needed
+    assert panels({"foreground": "segment/000.fg.png", "parts_cover_foreground": True}, wider) == exact

@@ -225,3 +225,54 @@ def test_index_png_reused_from_the_stored_part_map_is_what_encoding_gives(tmp_pa
     # the factories' maps are parts 1..k covering the foreground: every index PNG is the stored file
     rows = _rows(ws)
     assert len(rows) == 6 and all(row["label_index"]["bytes"] == stored[(row["object_id"], row["view"])] for row in rows)
+
+
+def _drop_cover_flags(ws):
+    """The records as a workspace written before the cover flags reads them."""
+    for o in ws.object_ids():
+        rec = ws.object_record(o)
+        for v in rec["views"]:
+            v.pop("gt_covers_mask", None)
+        (ws.object_dir(o) / "object.json").write_text(json.dumps(rec))
+
+
+def test_ingest_says_whether_the_ground_truth_covers_the_mask(tmp_path):
+    import cv2
+
+    f.folder_object(tmp_path / "src", "covered", views=2)
+    root = f.folder_object(tmp_path / "src", "wider", views=2)
+    (root / "masks").mkdir()
+    for v in range(2):  # the mask reaches 2 px beyond the parts: foreground in no part
+        mask = cv2.dilate((f.part_map(v) > 0).astype(np.uint8) * 255, np.ones((5, 5), np.uint8))
+        f.write_png(root / "masks" / f"{v:03d}.png", mask)
+    ingest(tmp_path / "src", tmp_path / "ws", progress=False)
+    ws = Workspace.open(tmp_path / "ws")
+    for o, expected in (("covered", True), ("wider", False)):
+        for v in ws.object_record(o)["views"]:
+            assert v["gt_covers_mask"] is expected, (o, v["name"])
+
+
+@pytest.mark.parametrize("wider", [False, True])
+def test_gt_shards_are_the_same_with_or_without_the_cover_flags(tmp_path, wider):
+    import cv2
+
+    root = f.folder_object(tmp_path / "src", "obj", views=3)
+    if wider:
+        (root / "masks").mkdir()
+        for v in range(3):
+            f.write_png(root / "masks" / f"{v:03d}.png",
+                        cv2.dilate((f.part_map(v) > 0).astype(np.uint8) * 255, np.ones((5, 5), np.uint8)))
+    ingest(tmp_path / "src", tmp_path / "ws", progress=False)
+    ws = Workspace.open(tmp_path / "ws")
+    shards = []
+    for drop in (False, True):
+        if drop:
+            _drop_cover_flags(ws)
+        rasterize(ws, RasterizeConfig(labels="gt"), force=True, progress=False, threads=1)
+        shards.append(_rows(ws))  # the rows: the file's metadata holds the records' fingerprint
+    assert len(shards[0]) == 3 and repr(shards[0]) == repr(shards[1])  # repr: NaN entries compare equal
+    # foreground beyond the parts stays foreground without a label (mask True, values NaN)
+    for row in _rows(ws):
+        maps = decode_row(row)
+        outside = maps["mask"] & (f.part_map(int(row["view"])) == 0)
+        assert outside.any() == wider and np.isnan(maps["friction"][outside]).all()

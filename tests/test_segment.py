@@ -45,6 +45,7 @@ def test_classical_splits_parts_inside_foreground(tmp_path):
             fg = read_label_png(ws.object_file(o, entry["foreground"])) > 0
             gt = f.part_map(int(v))
             assert ((parts > 0) == fg).all()  # every fg pixel in exactly one part, none outside
+            assert entry["parts_cover_foreground"] is bool((parts[fg] > 0).all())  # readers skip the fg file on it
             assert (fg == (gt > 0)).all()
             assert min(_best_ious(gt, parts)) > 0.85
             ids = [i["id"] for i in entry["info"]]

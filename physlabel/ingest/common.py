@@ -166,6 +166,8 @@ def _ingest_view(ws: Workspace, obj: SourceObject, view: SourceView, gt_ids: set
             raise ItemError(f"view {view.name}: part ids {sorted(unknown)[:5]} are not in gt/parts.json")
         atomic_write_bytes(folder / f"{view.name}.gt_parts.png", write_label_png(parts))
         entry["gt_parts"] = f"views/{view.name}.gt_parts.png"
+        if mask is not None:  # readers of both then need only the part map (labels.read_part_map)
+            entry["gt_covers_mask"] = not bool((mask & (parts == 0)).any())
     # Image bytes last among the view's files: a view entry exists only in the record.
     atomic_write_bytes(folder / f"{view.name}{img.ext}", img.data)
     return entry

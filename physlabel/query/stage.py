@@ -209,7 +209,9 @@ def view_panels(job: PanelJob) -> tuple[list[tuple[dict[str, Any], bytes, str, d
     try:
         bgr = read_bgr(ws.object_file(object_id, view["image"]))
         parts = read_label_png(ws.object_file(object_id, seg["parts"]), stored_dtype=True)
-        fg = load_mask(ws.object_file(object_id, seg["foreground"])) if seg.get("foreground") else None
+        # the foreground matters only where it reaches beyond the parts (segment records which)
+        fg = (load_mask(ws.object_file(object_id, seg["foreground"]))
+              if seg.get("foreground") and not seg.get("parts_cover_foreground") else None)
     except (ItemError, OSError) as exc:
         return [], {"view": view["name"], "reason": str(exc)}
     hints_for = _mock_hints(ws, object_id, view, bgr, parts, job.gt_parts) if job.mock else (lambda pid: {})

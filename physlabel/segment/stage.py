@@ -84,7 +84,9 @@ def segment_view(ws: Workspace, object_id: str, view: dict, cfg: SegmentConfig, 
     atomic_write_bytes(folder / f"{name}.parts.png", write_label_png(parts))
     atomic_write_bytes(folder / f"{name}.fg.png", write_label_png(fg.astype(np.uint8) * 255))
     entry = {"status": "ok", "parts": f"segment/{name}.parts.png", "foreground": f"segment/{name}.fg.png",
-             "foreground_source": fg_source, "info": info}
+             "foreground_source": fg_source, "info": info,
+             # readers then need only the part map (labels.read_part_map)
+             "parts_cover_foreground": not bool((fg & (parts == 0)).any())}
     if cfg.effective_backend == "sam2" and no_part_masks(raw, fg):
         entry["no_part_masks"] = NO_PART_MASKS  # the view is one part: say so, never pass it as segmented
     return entry, rgb, parts
