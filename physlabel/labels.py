@@ -140,9 +140,18 @@ def read_part_map(ws: Workspace, object_id: str, view: dict[str, Any], source: s
     parts = read_label_png(entry["parts"], data=png, stored_dtype=True)
     if (parts.shape[1], parts.shape[0]) != size:
         raise ItemError(f"view {view['name']}: part map size differs from the image")
+    fg = segment_foreground(ws, object_id, entry, size)
+    return StoredPartMap(parts > 0 if fg is None else fg | (parts > 0), parts, png)
+
+
+def segment_foreground(ws: Workspace, object_id: str, entry: dict[str, Any],
+                       size: tuple[int, int] | None = None) -> np.ndarray | None:
+    """A segment view entry's foreground mask, or None where it is the parts' pixels: the
+    entry names no file, or segment recorded that the parts cover it
+    (`parts_cover_foreground`), so the file need not be decoded."""
     if entry.get("foreground") and not entry.get("parts_cover_foreground"):
-        return StoredPartMap(load_mask(ws.object_file(object_id, entry["foreground"]), size) | (parts > 0), parts, png)
-    return StoredPartMap(parts > 0, parts, png)  # segment found every foreground pixel in a part
+        return load_mask(ws.object_file(object_id, entry["foreground"]), size)
+    return None
 
 
 def _read_bytes(path) -> bytes:

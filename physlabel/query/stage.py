@@ -19,8 +19,8 @@ import numpy as np
 
 from physlabel.errors import ItemError, TransientError, UserError
 from physlabel.fsutil import atomic_write_bytes
-from physlabel.imageio import load_mask, read_bgr, read_label_png
-from physlabel.labels import gt_truth_of_parts
+from physlabel.imageio import read_bgr, read_label_png
+from physlabel.labels import gt_truth_of_parts, segment_foreground
 from physlabel.query.panels import PanelComposer
 from physlabel.query.panel_pool import close_panel_pools, panel_pool
 from physlabel.stages.executors import map_ordered
@@ -209,9 +209,7 @@ def view_panels(job: PanelJob) -> tuple[list[tuple[dict[str, Any], bytes, str, d
     try:
         bgr = read_bgr(ws.object_file(object_id, view["image"]))
         parts = read_label_png(ws.object_file(object_id, seg["parts"]), stored_dtype=True)
-        # the foreground matters only where it reaches beyond the parts (segment records which)
-        fg = (load_mask(ws.object_file(object_id, seg["foreground"]))
-              if seg.get("foreground") and not seg.get("parts_cover_foreground") else None)
+        fg = segment_foreground(ws, object_id, seg)  # None: the parts' pixels
     except (ItemError, OSError) as exc:
         return [], {"view": view["name"], "reason": str(exc)}
     hints_for = _mock_hints(ws, object_id, view, bgr, parts, job.gt_parts) if job.mock else (lambda pid: {})

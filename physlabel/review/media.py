@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 
 from physlabel.errors import ItemError
-from physlabel.imageio import load_mask, read_label_png, read_rgb
+from physlabel.imageio import read_label_png, read_rgb
+from physlabel.labels import segment_foreground
 from physlabel.query.panels import PanelComposer, encode
 from physlabel.workspace import Workspace
 
@@ -69,6 +70,6 @@ def panel_image(ws: Workspace, object_id: str, view: str, part: int) -> tuple[by
     parts = read_label_png(ws.object_file(object_id, entry["parts"]))
     if not (parts == int(part)).any():
         raise ItemError(f"{object_id}: view {view} has no part {part}")
-    fg = load_mask(ws.object_file(object_id, entry["foreground"])) if entry.get("foreground") else None
+    fg = segment_foreground(ws, object_id, entry)
     size = int(((ws.read_record("query", object_id) or {}).get("config") or {}).get("panel_size") or 336)
     return encode(PanelComposer.from_rgb(rgb, parts, foreground=fg, panel=size).compose(int(part)), "jpeg")
