@@ -160,6 +160,13 @@ _LABEL_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRIT
               cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
 
 
+def is_plain_8bit_png(data: bytes) -> bool:
+    """True for a non-interlaced 8-bit greyscale PNG (its IHDR), as write_label_png writes
+    maps below 256 ids: every reader decodes such bytes to the same uint8 values."""
+    return (len(data) > 29 and data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR"
+            and data[24] == 8 and data[25] == 0 and data[28] == 0)
+
+
 def write_label_png(ids: np.ndarray) -> bytes:
     dtype = np.uint8 if int(ids.max(initial=0)) < 256 else np.uint16
     ok, buf = cv2.imencode(".png", ids.astype(dtype, copy=False), _LABEL_PNG)

@@ -216,7 +216,7 @@ def test_index_png_reused_from_the_stored_part_map_is_what_encoding_gives(tmp_pa
     shards = {}
     for reuse in (True, False):
         if not reuse:
-            monkeypatch.setattr(rast, "_plain_8bit_png", lambda data: False)
+            monkeypatch.setattr(rast, "is_plain_8bit_png", lambda data: False)
         rasterize(ws, force=True, progress=False, threads=1)
         shards[reuse] = {p.name: p.read_bytes() for p in shard_files(ws.root / "shards" / "data")}
     assert shards[True] == shards[False]

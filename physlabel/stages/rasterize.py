@@ -27,7 +27,7 @@ from tqdm import tqdm
 from physlabel import __version__
 from physlabel.errors import ItemError, UserError
 from physlabel.fsutil import atomic_write_json, read_json
-from physlabel.imageio import ids_in
+from physlabel.imageio import ids_in, is_plain_8bit_png
 from physlabel.labels import (LABEL_SOURCES, PartLabel, part_labels, read_part_map, resolve_source, upstream_stages,
                               usable_label_count)
 from physlabel.holdout import shard_metadata, workspace_holdout
@@ -126,13 +126,6 @@ def paint_view(fg: np.ndarray, parts: np.ndarray, labels: dict[int, PartLabel],
     return index, palette, False
 
 
-def _plain_8bit_png(data: bytes) -> bool:
-    """True for a non-interlaced 8-bit greyscale PNG (IHDR): every reader decodes its bytes to
-    the same uint8 values, as write_label_png writes the maps of ingest and segment."""
-    return (len(data) > 29 and data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR"
-            and data[24] == 8 and data[25] == 0 and data[28] == 0)
-
-
 def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCache,
                  color: bool = False) -> list[dict[str, Any]]:
     record = ws.object_record(object_id)
@@ -148,7 +141,7 @@ def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCac
         index, palette, is_part_map = paint_view(stored.fg, stored.parts, view_labels, physics)
         # the stored uint8 map's PNG is the index PNG when the two maps are one (about a
         # fifth of a view's cost saved); write_label_png writes it otherwise
-        reuse = is_part_map and stored.parts.dtype == np.uint8 and _plain_8bit_png(stored.png)
+        reuse = is_part_map and is_plain_8bit_png(stored.png)
         image_path = ws.object_file(object_id, view["image"])
         rows.append(make_row(
             object_id=object_id, view=view["name"], split=record["split"], image_bytes=image_path.read_bytes(),
