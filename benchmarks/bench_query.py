@@ -13,8 +13,11 @@ each part is one call (the figures say so: calls = parts).
    (one OpenCV thread, as in the panel workers).
 2. Concurrency: against the loopback mock server (physlabel.vlm.fake_server, its own
    process, answering every request after --delay s) with N requests in flight. Offered
-   = N / delay parts/s (the ideal); achieved = calls / wall seconds; efficiency = their
-   ratio. The client uses `--panel-workers` as the command's default does (the CPUs
+   = N / delay parts/s (the ideal); achieved = calls / seconds, over two spans: the whole
+   stage (its start and wrap-up included: listing objects, the server check, the first
+   panels, the summary, the workers' exit, about 0.2 s per run) and the server's busy span
+   (first request in to last answer out, from its /_stats), the rate a long run keeps up;
+   efficiency = achieved / offered. The client uses `--panel-workers` as the command's default does (the CPUs
    available), started before the clock (a long run starts them once). CPU use during
    the run of the client (its process and the panel workers, without their start) and of
    the server is reported, so the point where this machine's cores saturate shows.
@@ -100,6 +103,7 @@ def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) ->
     from physlabel.query.panel_pool import panel_pool
     from physlabel.stages.executors import usable_cpus
     from physlabel.stages.runner import run_stage
+    from physlabel.vlm.transport import Transport
 
     ws = fresh_workspace(template, dest)
     workers = usable_cpus()
@@ -121,6 +125,8 @@ def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) ->
         seconds = time.perf_counter() - t0
         self1, kids1 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
         server_cpu = _process_cpu_s(server.pid) - server_cpu0
+        stats = Transport(connect_timeout=5, read_timeout=5).request("GET", url + "/_stats", headers={})
+        server_span = json.loads(stats.data)["span_s"]  # the server's busy span: first request to last answer
     finally:
         server.kill()
         server.wait()
@@ -130,7 +136,9 @@ def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) ->
     offered = in_flight / delay
     return {"in_flight": in_flight, "parts": parts, "calls": made, "seconds": seconds,
             "offered_parts_per_s": offered, "achieved_parts_per_s": made / seconds,
-            "efficiency": made / seconds / offered, "client_cores": client_cpu / seconds,
+            "efficiency": made / seconds / offered, "server_span_s": server_span,
+            "steady_parts_per_s": made / server_span, "steady_efficiency": made / server_span / offered,
+            "client_cores": client_cpu / seconds,
             "server_cores": server_cpu / seconds, "done": report.counts["done"]}
 
 
@@ -157,12 +165,13 @@ def main() -> None:
               f"{cpu['parts']} parts: views, panels, encoding, validation, cache, records at "
               f"{args.size}x{args.size}, {args.view_format} views (target <= 2 ms)")
         runs = [concurrency_run(tmp / "template", tmp / "ws", n, args.delay) for n in args.in_flight]
-    print(f"{'in flight':>9} {'offered/s':>10} {'achieved/s':>11} {'efficiency':>10} {'client cores':>12} "
-          f"{'server cores':>12} {'calls':>6} {'parts':>6}")
+    print(f"{'in flight':>9} {'offered/s':>10} {'achieved/s':>11} {'efficiency':>10} {'steady/s':>9} {'steady eff':>10} "
+          f"{'client cores':>12} {'server cores':>12} {'calls':>6} {'parts':>6}")
     for r in runs:
         print(f"{r['in_flight']:>9} {r['offered_parts_per_s']:>10.0f} {r['achieved_parts_per_s']:>11.1f} "
-              f"{r['efficiency']:>10.3f} {r['client_cores']:>12.2f} {r['server_cores']:>12.2f} {r['calls']:>6} "
-              f"{r['parts']:>6}")
+              f"{r['efficiency']:>10.3f} {r['steady_parts_per_s']:>9.1f} {r['steady_efficiency']:>10.3f} "
+              f"{r['client_cores']:>12.2f} {r['server_cores']:>12.2f} {r['calls']:>6} {r['parts']:>6}")
+    print("(achieved/efficiency: over the whole stage; steady: over the server's busy span, first request to last answer)")
     best = max(runs, key=lambda r: r["achieved_parts_per_s"])
     print(f"saturation: at most {best['achieved_parts_per_s']:.0f} parts/s here ({best['in_flight']} in flight; "
           f"client {best['client_cores']:.2f} + server {best['server_cores']:.2f} of {os.cpu_count()} cores)")

@@ -89,9 +89,12 @@ def rows(name: str, f) -> list[tuple[str, str, str, str]]:
                 "<= 2 ms", check(f["cpu"]["cpu_ms_per_part"] <= 2))]
         for n, r in runs.items():
             target = {16: 0.95, 64: 0.90}.get(n)
-            out.append((f"HTTP efficiency, {n} in flight (100 ms server; {r['offered_parts_per_s']:.0f} parts/s offered)",
-                        f"{r['efficiency']:.3f} ({r['achieved_parts_per_s']:.0f}/s)",
-                        f">= {target}" if target else "reported", check(r["efficiency"] >= target) if target else ""))
+            # judged over the server's busy span (what a long run keeps up); the whole stage's
+            # figure beside it also pays the run's fixed start and wrap-up
+            out.append((f"HTTP efficiency, {n} in flight (100 ms server; {r['offered_parts_per_s']:.0f} parts/s offered): "
+                        "server's busy span; whole stage",
+                        f"{r['steady_efficiency']:.3f} ({r['steady_parts_per_s']:.0f}/s); {r['efficiency']:.3f}",
+                        f">= {target}" if target else "reported", check(r["steady_efficiency"] >= target) if target else ""))
         best = max(runs.values(), key=lambda r: r["achieved_parts_per_s"])
         out.append(("saturation: most parts/s achieved (client + server cores busy)",
                     f"{best['achieved_parts_per_s']:.0f} ({best['client_cores']:.2f} + {best['server_cores']:.2f})",

@@ -129,6 +129,20 @@ def test_panel_workers_need_one_local_process(cli_run, tmp_path):
     assert result.exit_code == 2 and "--panel-workers applies to one local process" in result.output
 
 
+def test_panel_workers_run_at_a_lower_priority_than_the_requests_process():
+    """The process that keeps requests in flight must get a core the moment an answer
+    arrives; the panel workers take what is left (panel_pool.WORKER_NICE)."""
+    import os
+
+    from physlabel.query.panel_pool import WORKER_NICE, close_panel_pools, panel_pool
+
+    try:
+        worker_nice = panel_pool(1).submit(os.nice, 0).result()
+    finally:
+        close_panel_pools()
+    assert worker_nice == min(19, os.nice(0) + WORKER_NICE) > os.nice(0) or os.nice(0) == 19
+
+
 def test_panel_workers_exit_when_their_process_is_killed(tmp_path):
     """A killed query run (SIGKILL: no clean-up runs) leaves no panel worker behind."""
     import os

@@ -228,6 +228,25 @@ def test_identical_calls_in_flight_are_made_once(tmp_path):
         assert client.ask(req()).cached and len(server.requests) == 1
 
 
+def test_fake_server_counts_its_delay_from_arrival_and_reports_its_busy_span():
+    """What bench_query's steady-state efficiency reads: /_stats spans the first request's
+    arrival to the last answer; an answer never comes before delay_s."""
+    import json
+    import time
+
+    from physlabel.vlm.transport import Transport
+
+    t = Transport(connect_timeout=5, read_timeout=5)
+    with FakeVLMServer(delay_s=0.2) as server:
+        assert json.loads(t.request("GET", server.url + "/_stats", headers={}).data) == {"posts": 0, "span_s": None}
+        start = time.monotonic()
+        for _ in range(2):
+            t.request("POST", server.url + "/v1/chat/completions", body=b"{}", headers={"Content-Type": "application/json"})
+        took = time.monotonic() - start
+        stats = json.loads(t.request("GET", server.url + "/_stats", headers={}).data)
+    assert stats["posts"] == 2 and 0.4 <= stats["span_s"] <= took
+
+
 def test_missing_local_model_stops_with_one_line(cli_run, tmp_path):
     ws = _ws(tmp_path, n=2, views=1)
     result = cli_run("query", ws.root, "--backend", "local", "--model", tmp_path / "no-such-model", "-q", ok=False)

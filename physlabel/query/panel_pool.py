@@ -31,11 +31,20 @@ def panel_pool(workers: int) -> ProcessPoolExecutor | None:
         return pool
 
 
+# Panel building is throughput work; the requests' process is latency work: a thread whose
+# answer has arrived must get a core at once, or every slot stays busy longer than the
+# server takes. At the lowest priority the workers still get every core nobody else wants
+# (benchmarks/bench_query.py: 16 in flight, 0.90 -> 0.92 of the ideal on 2 cores).
+WORKER_NICE = 19
+
+
 def _start_worker(parent: int) -> None:
-    """In each worker: one OpenCV thread (the processes are the parallelism; OpenCV's own
-    pool in every worker only added contention), and exit with the parent."""
+    """In each worker: the lowest CPU priority, one OpenCV thread (the processes are the
+    parallelism; OpenCV's own pool in every worker only added contention), and exit with
+    the parent."""
     import cv2
 
+    os.nice(WORKER_NICE)
     cv2.setNumThreads(1)
     _exit_with_parent(parent)
 

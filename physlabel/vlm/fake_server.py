@@ -45,6 +45,9 @@ class FakeVLMServer:
         self.headers: list[dict[str, str]] = []
         self._count = 0
         self._lock = threading.Lock()
+        # the server's view of a run: from the first request's arrival to the last answer sent
+        self.first_arrival: float | None = None
+        self.last_answer: float | None = None
         server = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -66,6 +69,8 @@ class FakeVLMServer:
                     body = {"object": "list", "data": [{"id": m, "object": "model"} for m in server.models]}
                 elif self.path.startswith("/version") and server.version:
                     body = {"version": server.version}
+                elif self.path.startswith("/_stats"):  # ours, for benchmarks: how busy it was kept
+                    body = server.stats()
                 else:
                     return self._send(404, b'{"error": "not found"}')
                 self._send(200, json.dumps(body).encode())
@@ -77,6 +82,7 @@ class FakeVLMServer:
                     pass  # the client gave up (a timeout it was meant to hit)
 
             def _handle(self):
+                arrived = time.monotonic()  # the headers are in: the delay counts from here
                 length = int(self.headers.get("Content-Length", 0))
                 raw = self.rfile.read(length) or b"{}"
                 body = json.loads(raw)
@@ -86,12 +92,14 @@ class FakeVLMServer:
                 with server._lock:
                     index = server._count
                     server._count += 1
+                    if server.first_arrival is None:
+                        server.first_arrival = arrived
                     if server.keep_requests:
                         server.requests.append(body)
                         server.headers.append(dict(self.headers))
                 fault = server.faults(index)
-                if server.delay_s:
-                    time.sleep(server.delay_s)
+                if server.delay_s:  # answering delay_s after the request came, however long it took to read
+                    time.sleep(max(0.0, arrived + server.delay_s - time.monotonic()))
                 if fault == "slow":
                     time.sleep(server.slow_s)
                 if fault == "hang":
@@ -118,6 +126,8 @@ class FakeVLMServer:
                     self.close_connection = True
                     return
                 self._send(200, payload)
+                with server._lock:
+                    server.last_answer = time.monotonic()
 
             def _payload(self, content: str, finish: str = "stop") -> bytes:
                 if self.path.startswith("/api/chat"):
@@ -139,6 +149,12 @@ class FakeVLMServer:
         self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self._httpd.daemon_threads = True
         self._thread = threading.Thread(target=self._httpd.serve_forever, daemon=True)
+
+    def stats(self) -> dict[str, Any]:
+        """POSTs received, and seconds from the first one's arrival to the last 200 answer."""
+        with self._lock:
+            span = None if self.first_arrival is None or self.last_answer is None else self.last_answer - self.first_arrival
+            return {"posts": self._count, "span_s": span}
 
     @property
     def url(self) -> str:
