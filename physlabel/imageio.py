@@ -154,6 +154,11 @@ def ids_in(ids: np.ndarray, mask: np.ndarray | None = None) -> list[int]:
     return [int(i) for i in np.flatnonzero(counts)]
 
 
+def part_ids_in(parts: np.ndarray) -> list[int]:
+    """The part ids of a part map (0 = no part), ascending."""
+    return [i for i in ids_in(parts) if i > 0]
+
+
 # Id maps are piecewise constant: run-length deflate on unfiltered rows is 4x faster to
 # write and 15x faster to read than the default filters, and smaller (benchmarks/bench_rasterize.py).
 _LABEL_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,

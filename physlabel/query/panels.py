@@ -10,7 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from physlabel.imageio import ids_in
+from physlabel.imageio import part_ids_in
 from physlabel.query.jpeg_rows import MCU, JpegRows, encode_rows, splice
 
 DIM = 0.35  # brightness kept by the other parts in the highlighted panel
@@ -76,7 +76,7 @@ class PanelComposer:
 
     def part_ids(self) -> list[int]:
         """The ids (> 0) present in the view, ascending."""
-        return [i for i in ids_in(self.parts) if i > 0]
+        return part_ids_in(self.parts)
 
     @classmethod
     def from_rgb(cls, rgb: np.ndarray, parts: np.ndarray, **kw) -> "PanelComposer":

@@ -10,7 +10,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from physlabel.imageio import ids_in
+from physlabel.imageio import part_ids_in
 from physlabel.refine.correspondence import ViewParts
 
 
@@ -55,7 +55,7 @@ def build_composite(views: list[ViewParts], *, tile: int = 320, labels: dict[tup
         rgb, parts = _crop_square(view)
         rgb = cv2.resize(rgb, (tile, tile), interpolation=cv2.INTER_AREA)
         parts = cv2.resize(parts.astype(np.int32), (tile, tile), interpolation=cv2.INTER_NEAREST)
-        for p in [q for q in ids_in(parts) if q > 0]:
+        for p in part_ids_in(parts):
             mask = (parts == p).astype(np.uint8)
             contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
             cv2.drawContours(rgb, contours, -1, (255, 40, 40), 1)

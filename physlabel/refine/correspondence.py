@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from physlabel.imageio import ids_in
+from physlabel.imageio import part_ids_in
 
 SAMPLES_PER_PART = 1500
 DEPTH_TOLERANCE = 0.03  # relative: reprojected depth within 3 % of the other view's depth
@@ -59,7 +59,7 @@ class ViewParts:
 
     def part_ids(self) -> list[int]:
         if self._ids is None:  # the maps do not change: counted once, not per pass and pair
-            self._ids = [p for p in ids_in(self.parts) if p > 0]
+            self._ids = part_ids_in(self.parts)
         return self._ids
 
     def depth_pixels(self) -> dict[int, tuple[np.ndarray, np.ndarray]]:
