@@ -1,4 +1,5 @@
 import json
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -538,3 +539,35 @@ def test_classical_groups_alike_fragments_whatever_their_shapes():
     raw, scores = segment_classical(rgb, fg, None, ClassicalConfig(fragment_area=0))
     parts, _ = clean_part_map(raw, fg, post, scores)
     assert parts[93, 26] != parts[84, 101]
+
+
+def _strip_scene(size: int = 256):
+    """A body of two halves with a 2 px band of a third label between them (the blended
+    pixels along a colour edge), and a 2 px wide stem standing on the upper half."""
+    fg = np.zeros((size, size), bool)
+    labels = np.zeros((size, size), np.int32)
+    fg[60:220, 40:216] = True
+    labels[60:139, 40:216] = 1
+    labels[139:141, 40:216] = 2  # the band
+    labels[141:220, 40:216] = 3
+    fg[10:60, 120:122] = True
+    labels[10:60, 120:122] = 4  # the stem: thin, but against the background
+    return labels, fg
+
+
+def test_strips_between_parts_join_a_neighbour_and_thin_parts_against_the_background_stay():
+    labels, fg = _strip_scene()
+    parts, _ = clean_part_map(labels, fg, PostConfig().for_backend("classical"))
+    band, stem = parts[139:141, 40:216], parts[10:60, 120:122]
+    assert np.unique(band).size == 1 and band[0, 0] in (parts[100, 100], parts[180, 100])  # merged
+    assert np.unique(stem).size == 1 and stem[0, 0] not in (parts[100, 100], parts[180, 100], 0)  # kept
+    assert len(np.unique(parts[fg])) == 3
+    # off (0, and sam2's default): every part stays
+    for cfg in (PostConfig(strip_width=0).for_backend("classical"), PostConfig().for_backend("sam2")):
+        kept, _ = clean_part_map(labels, fg, replace(cfg, min_part_area=0.0, sliver_width=0))
+        assert len(np.unique(kept[fg])) == 4
+    # the width is a fraction of the view's side: the same scene at twice the size, twice as wide
+    big_labels = cv2.resize(labels, (512, 512), interpolation=cv2.INTER_NEAREST)
+    big_fg = cv2.resize(fg.astype(np.uint8), (512, 512), interpolation=cv2.INTER_NEAREST) > 0
+    big, _ = clean_part_map(big_labels, big_fg, PostConfig().for_backend("classical"))
+    assert len(np.unique(big[big_fg])) == 3

@@ -16,9 +16,12 @@ import numpy as np
 
 
 # per backend defaults of the fields left None: the classical segmenter's thin parts
-# (legs, stems 2-3 px at 256 px) survive only with a small minimum area and no sliver test
-BACKEND_POST_DEFAULTS = {"sam2": {"min_part_area": 0.004, "sliver_width": 1},
-                         "classical": {"min_part_area": 0.001, "sliver_width": 0}}
+# (legs, stems 2-3 px at 256 px) survive only with a small minimum area and no sliver test;
+# its strips of mixed pixels (up to about 2 px wide at its 256 px working side) are merged
+BACKEND_POST_DEFAULTS = {"sam2": {"min_part_area": 0.004, "sliver_width": 1, "strip_width": 0.0},
+                         "classical": {"min_part_area": 0.001, "sliver_width": 0, "strip_width": 0.008}}
+STRIP_MAX_AREA = 0.02  # a strip is below this fraction of the foreground
+STRIP_MAX_OUTLINE = 0.5  # ... and at most this share of its boundary is the object's outline
 
 
 @dataclass(frozen=True)
@@ -29,6 +32,12 @@ class PostConfig:
     max_parts: int = 32
     sliver_width: int | None = None  # a part that an opening of this radius removes (>85 %) is a
     # sliver; 0 = no sliver test; None: the backend's default (sam2 1, classical 0)
+    # a strip: a part below STRIP_MAX_AREA of the foreground whose mean width (2 x area /
+    # boundary length) is at most this fraction of the view's longer side, and whose boundary
+    # lies mostly against other parts (a leg or a stem lies against the background): the
+    # blended pixels along a colour edge or a shading band; it joins the neighbour it shares
+    # the most boundary with. 0 = off; None: the backend's default (sam2 0, classical 0.008)
+    strip_width: float | None = None
 
     def for_backend(self, backend: str) -> "PostConfig":
         """This config with the None fields set to the backend's defaults (sam2's for others)."""
@@ -134,6 +143,18 @@ def _slivers(labels: np.ndarray, radius: int) -> np.ndarray:
     return out
 
 
+def _strips(labels: np.ndarray, width: float, max_area: float) -> np.ndarray:
+    """Per label id: is it a strip (PostConfig.strip_width)? 0 (outside the foreground)
+    counts as the outline; the image border is no boundary."""
+    n = int(labels.max()) + 1
+    area = np.bincount(labels.ravel(), minlength=n)
+    adj = adjacency(labels)
+    boundary = adj.sum(axis=1)
+    out = (area > 0) & (area < max_area) & (2 * area <= width * boundary) & (adj[:, 0] <= STRIP_MAX_OUTLINE * boundary)
+    out[0] = False
+    return out
+
+
 def renumber(labels: np.ndarray) -> np.ndarray:
     """Ids 1..n by decreasing area; 0 stays 0."""
     n = int(labels.max()) + 1
@@ -187,6 +208,13 @@ def clean_part_map(labels: np.ndarray, fg: np.ndarray, cfg: PostConfig = PostCon
         if bad[1:].all():  # keep the largest part
             bad[int(np.argmax(area[1:])) + 1] = False
         labels = renumber(merge_into_neighbours(labels, bad))
+    if cfg.strip_width > 0:  # after the slivers: what is left are parts, and strips between them
+        width, max_area = cfg.strip_width * max(fg.shape), STRIP_MAX_AREA * float(fg.sum())
+        for _ in range(4):
+            strip = _strips(labels, width, max_area)
+            if not strip.any() or strip.sum() >= int(labels.max()):  # never the last part
+                break
+            labels = renumber(merge_into_neighbours(labels, strip))
     # cap the number of parts: merge the smallest into neighbours
     while int(labels.max()) > cfg.max_parts:
         n = int(labels.max()) + 1
