@@ -17,8 +17,8 @@ each part is one call (the figures say so: calls = parts).
    stage (its start and wrap-up included: listing objects, the server check, the first
    panels, the summary, the workers' exit, about 0.2 s per run) and the server's busy span
    (first request in to last answer out, from its /_stats), the rate a long run keeps up;
-   efficiency = achieved / offered. The client uses `--panel-workers` as the command's default does (the CPUs
-   available), started before the clock (a long run starts them once). CPU use during
+   efficiency = achieved / offered. The client uses `--panel-workers` as the command's
+   default does (the CPUs available), started before the clock (a long run starts them once). CPU use during
    the run of the client (its process and the panel workers, without their start) and of
    the server is reported, so the point where this machine's cores saturate shows.
 """

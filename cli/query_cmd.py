@@ -25,8 +25,8 @@ from physlabel.cli.vlm_options import backend_options, pop_vlm_options, vlm_opti
 @click.option("--prompt-version", default="query_v1", show_default=True, help="Template in prompts/.")
 @click.option("--panel-workers", type=click.IntRange(0), default=None, metavar="N",
               help="Processes that read views and build the panels while this one keeps the requests in "
-                   "flight; they run at the lowest CPU priority (0: build them here) [default: the CPUs available with --backend http and "
-                   "--workers 1, else 0]. docs/scale.md")
+                   "flight; they run at the lowest CPU priority (0: build them here) [default: the CPUs "
+                   "available with --backend http and --workers 1, else 0]. docs/scale.md")
 @force_option
 @workers_option
 @executor_options

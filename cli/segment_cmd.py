@@ -27,6 +27,10 @@ from physlabel.cli.common import device_option, finish, force_option, quiet_opti
 @click.option("--min-part-area", type=click.FloatRange(0, 1), default=None,
               help="Parts smaller than this fraction of the foreground are absorbed by neighbours "
                    "[0.001 for classical, 0.004 for sam2].")
+@click.option("--strip-width", type=click.FloatRange(0, 1), default=None,
+              help="Parts under 2 % of the foreground, at most this fraction of the view's side wide on "
+                   "average and lying mostly against other parts (blended pixels along an edge) join a "
+                   "neighbour; 0 = off [0.008 for classical, 0 for sam2].")
 @click.option("--max-parts", type=click.IntRange(1, 65535), default=32, show_default=True, help="Cap on parts per view.")
 @click.option("--preview", is_flag=True, help="Also write objects/<id>/segment/preview.png (parts coloured and numbered).")
 @force_option
@@ -34,13 +38,13 @@ from physlabel.cli.common import device_option, finish, force_option, quiet_opti
 @executor_options
 @quiet_option
 def segment(ws, backend, model, points_per_side, points_per_batch, iou_thresh, stability_thresh, device,
-            superpixels, merge_threshold, no_depth, min_part_area, max_parts, preview, force, workers,
+            superpixels, merge_threshold, no_depth, min_part_area, strip_width, max_parts, preview, force, workers,
             executor, ray_address, cpus_per_worker, gpus_per_worker, quiet):
     """Write non-overlapping part maps of every view to WS/objects/<id>/segment/.
 
     Foreground from the view's mask (alpha or mask file), else estimated from the light
     backdrop; parts from SAM2 automatic masks or the classical superpixel-merging
-    segmenter; shared clean-up (no overlaps, fragments and slivers absorbed, holes
+    segmenter; shared clean-up (no overlaps, fragments, slivers and strips absorbed, holes
     filled, at most --max-parts). Bad views are recorded with their reason.
     """
     from physlabel.segment.classical import ClassicalConfig
@@ -55,7 +59,7 @@ def segment(ws, backend, model, points_per_side, points_per_batch, iou_thresh, s
                                   {"threshold": merge_threshold, "no_depth_threshold": merge_threshold})),
         sam2=Sam2Config(model=model, points_per_side=points_per_side, points_per_batch=points_per_batch,
                         pred_iou_thresh=iou_thresh, stability_score_thresh=stability_thresh, device=device),
-        post=PostConfig(min_part_area=min_part_area, max_parts=max_parts),
+        post=PostConfig(min_part_area=min_part_area, strip_width=strip_width, max_parts=max_parts),
         use_depth=not no_depth, preview=preview)
     workspace = Workspace.open(ws)
     report = segment_ws(workspace, cfg, force=force, workers=workers, progress=not quiet,

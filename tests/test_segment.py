@@ -211,11 +211,11 @@ def test_cli_segment(tmp_path):
     from physlabel.cli.segment_cmd import segment as cmd
 
     ws = _workspace(tmp_path, n=1, views=2)
-    result = CliRunner().invoke(cmd, [str(ws.root), "-q", "--max-parts", "4", "--preview"])
+    result = CliRunner().invoke(cmd, [str(ws.root), "-q", "--max-parts", "4", "--strip-width", "0", "--preview"])
     assert result.exit_code == 0, result.output
     assert "segment: 1 done" in result.output
     rec = json.loads((ws.object_dir(ws.object_ids()[0]) / "segment.json").read_text())
-    assert rec["config"]["post"]["max_parts"] == 4
+    assert rec["config"]["post"]["max_parts"] == 4 and rec["config"]["post"]["strip_width"] == 0
 
 
 def _fold_view(concave: bool, size=128):
@@ -328,8 +328,9 @@ def test_post_config_backend_defaults():
     sam2 = PostConfig().for_backend("sam2")
     assert (sam2.min_part_area, sam2.sliver_width) == (0.004, 1)
     assert PostConfig(min_part_area=0.01).for_backend("classical").min_part_area == 0.01  # explicit wins
+    assert (classical.strip_width, sam2.strip_width) == (0.008, 0.0)
     rec = SegmentStage(SegmentConfig()).config()
-    assert rec["post"]["min_part_area"] == 0.001 and rec["post"]["sliver_width"] == 0
+    assert rec["post"]["min_part_area"] == 0.001 and rec["post"]["sliver_width"] == 0 and rec["post"]["strip_width"] == 0.008
 
 
 def _stripes_view(size=128):
