@@ -28,8 +28,8 @@ from physlabel.cli.common import device_option, finish, force_option, quiet_opti
               help="Parts smaller than this fraction of the foreground are absorbed by neighbours "
                    "[0.001 for classical, 0.004 for sam2].")
 @click.option("--strip-width", type=click.FloatRange(0, 1), default=None,
-              help="Parts under 2 % of the foreground, at most this fraction of the view's side wide on "
-                   "average and lying mostly against other parts (blended pixels along an edge) join a "
+              help="Parts under 2 % of the foreground, at most this fraction of the view's longer side wide "
+                   "on average and lying mostly against other parts (blended pixels along an edge) join a "
                    "neighbour; 0 = off [0.008 for classical, 0 for sam2].")
 @click.option("--max-parts", type=click.IntRange(1, 65535), default=32, show_default=True, help="Cap on parts per view.")
 @click.option("--preview", is_flag=True, help="Also write objects/<id>/segment/preview.png (parts coloured and numbered).")
