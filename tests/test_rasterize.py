@@ -236,15 +236,19 @@ def _drop_cover_flags(ws):
         (ws.object_dir(o) / "object.json").write_text(json.dumps(rec))
 
 
-def test_ingest_says_whether_the_ground_truth_covers_the_mask(tmp_path):
+def _masks_beyond_the_parts(root, views):
+    """masks/ for a factory object, each reaching 2 px beyond its parts: foreground in no part."""
     import cv2
 
-    f.folder_object(tmp_path / "src", "covered", views=2)
-    root = f.folder_object(tmp_path / "src", "wider", views=2)
     (root / "masks").mkdir()
-    for v in range(2):  # the mask reaches 2 px beyond the parts: foreground in no part
+    for v in range(views):
         mask = cv2.dilate((f.part_map(v) > 0).astype(np.uint8) * 255, np.ones((5, 5), np.uint8))
         f.write_png(root / "masks" / f"{v:03d}.png", mask)
+
+
+def test_ingest_says_whether_the_ground_truth_covers_the_mask(tmp_path):
+    f.folder_object(tmp_path / "src", "covered", views=2)
+    _masks_beyond_the_parts(f.folder_object(tmp_path / "src", "wider", views=2), 2)
     ingest(tmp_path / "src", tmp_path / "ws", progress=False)
     ws = Workspace.open(tmp_path / "ws")
     for o, expected in (("covered", True), ("wider", False)):
@@ -254,14 +258,9 @@ def test_ingest_says_whether_the_ground_truth_covers_the_mask(tmp_path):
 
 @pytest.mark.parametrize("wider", [False, True])
 def test_gt_shards_are_the_same_with_or_without_the_cover_flags(tmp_path, wider):
-    import cv2
-
     root = f.folder_object(tmp_path / "src", "obj", views=3)
     if wider:
-        (root / "masks").mkdir()
-        for v in range(3):
-            f.write_png(root / "masks" / f"{v:03d}.png",
-                        cv2.dilate((f.part_map(v) > 0).astype(np.uint8) * 255, np.ones((5, 5), np.uint8)))
+        _masks_beyond_the_parts(root, 3)
     ingest(tmp_path / "src", tmp_path / "ws", progress=False)
     ws = Workspace.open(tmp_path / "ws")
     shards = []
