@@ -21,6 +21,11 @@ each part is one call (the figures say so: calls = parts).
    default does (the CPUs available), started before the clock (a long run starts them once). CPU use during
    the run of the client (its process and the panel workers, without their start) and of
    the server is reported, so the point where this machine's cores saturate shows.
+3. The HTTP client alone: the same server and in-flight levels, --http-requests distinct
+   ready-made images (random bytes of a panel's size, digest and base64 made beforehand,
+   as the panel workers hand them over) sent through the cached client without a cache:
+   client and server CPU per request and the efficiency when nothing but requests is
+   made. Set beside 2., it shows whether the requests or the panels limit a run.
 """
 from __future__ import annotations
 
@@ -142,6 +147,40 @@ def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) ->
             "server_cores": server_cpu / seconds, "done": report.counts["done"]}
 
 
+def http_only_run(in_flight: int, delay: float, requests: int, image_bytes: int = 60_000) -> dict:
+    """Requests alone: distinct ready-made images through VLMClient + HttpBackend (no cache)."""
+    import numpy as np
+
+    from physlabel.vlm.base import EncodedImage, VLMRequest
+    from physlabel.vlm.client import VLMClient
+    from physlabel.vlm.http import HttpBackend
+    from physlabel.vlm.prompts import render
+    from physlabel.vlm.schema import part_schema
+
+    vocabulary = ["plastic", "metal", "wood"]
+    prompt = render("query_v1", vocabulary="\n".join(f"- {m}" for m in vocabulary))
+    rng = np.random.default_rng(0)
+    images = [EncodedImage.of(rng.bytes(image_bytes)) for _ in range(requests)]
+    server = subprocess.Popen([sys.executable, "-m", "physlabel.vlm.fake_server", "--delay", str(delay),
+                               "--model", "bench"], stdout=subprocess.PIPE, text=True)
+    try:
+        url = server.stdout.readline().strip()
+        client = VLMClient(HttpBackend(url=url, model="bench", concurrency=in_flight), None, prompt_version="query_v1")
+        schema = part_schema(vocabulary)
+        server_cpu0, cpu0, t0 = _process_cpu_s(server.pid), time.process_time(), time.perf_counter()
+        futures = [client.submit(VLMRequest(images=[image], prompt=prompt, schema=schema, task="query"))
+                   for image in images]
+        failed = sum(f.result().text is None for f in futures)
+        seconds, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+        server_cpu = _process_cpu_s(server.pid) - server_cpu0
+    finally:
+        server.kill()
+        server.wait()
+    return {"in_flight": in_flight, "requests": requests, "failed": failed, "seconds": seconds,
+            "efficiency": requests / seconds / (in_flight / delay), "client_cpu_ms": 1000 * cpu / requests,
+            "server_cpu_ms": 1000 * server_cpu / requests}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--objects", type=int, default=96)
@@ -151,6 +190,8 @@ def main() -> None:
     ap.add_argument("--delay", type=float, default=0.1, help="the server's answer time, seconds")
     ap.add_argument("--view-format", choices=["jpeg", "png"], default="jpeg",
                     help="how the views are stored: jpeg (as ABO renders and photos) or png (synth's own)")
+    ap.add_argument("--http-requests", type=int, default=2000,
+                    help="requests per in-flight level of the HTTP-client-alone run (0: skip it)")
     ap.add_argument("--json-out", default=None, help="also write the figures as JSON (benchmarks/run_all.py)")
     args = ap.parse_args()
 
@@ -175,9 +216,14 @@ def main() -> None:
     best = max(runs, key=lambda r: r["achieved_parts_per_s"])
     print(f"saturation: at most {best['achieved_parts_per_s']:.0f} parts/s here ({best['in_flight']} in flight; "
           f"client {best['client_cores']:.2f} + server {best['server_cores']:.2f} of {os.cpu_count()} cores)")
+    http_only = [http_only_run(n, args.delay, args.http_requests) for n in args.in_flight] if args.http_requests else []
+    for r in http_only:
+        print(f"HTTP client alone, {r['in_flight']:>3} in flight: efficiency {r['efficiency']:.3f}, client "
+              f"{r['client_cpu_ms']:.2f} ms and server {r['server_cpu_ms']:.2f} ms CPU per request "
+              f"({r['requests']} requests, {r['failed']} failed)")
     if args.json_out:
         Path(args.json_out).write_text(json.dumps({"cpu": cpu, "runs": runs, "cpus": os.cpu_count(),
-                                                   "view_format": args.view_format}))
+                                                   "view_format": args.view_format, "http_only": http_only}))
 
 
 def _real_path_stage():

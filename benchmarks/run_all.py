@@ -99,6 +99,10 @@ def rows(name: str, f) -> list[tuple[str, str, str, str]]:
         out.append(("saturation: most parts/s achieved (client + server cores busy)",
                     f"{best['achieved_parts_per_s']:.0f} ({best['client_cores']:.2f} + {best['server_cores']:.2f})",
                     "reported", f"{f['cpus']} cores"))
+        for r in f.get("http_only", []):  # the requests alone: do they or the panels limit a run?
+            out.append((f"HTTP client alone (ready-made images), {r['in_flight']} in flight: efficiency; "
+                        "client / server CPU per request",
+                        f"{r['efficiency']:.3f}; {r['client_cpu_ms']:.2f} / {r['server_cpu_ms']:.2f} ms", "reported", ""))
         return out
     if name == "rasterize":
         threaded = [r for r in f if r["threads"] > 1] or f

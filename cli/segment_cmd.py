@@ -22,7 +22,7 @@ from physlabel.cli.common import device_option, finish, force_option, quiet_opti
 @click.option("--superpixels", type=click.IntRange(4), default=800, show_default=True, help="classical: watershed seeds per view.")
 @click.option("--merge-threshold", type=click.FloatRange(0), default=None,
               help="classical: merge cost (about a Lab distance) where merging stops; higher = fewer parts "
-                   "[18 with depth, 9 without].")
+                   "[18 with depth, 12 without].")
 @click.option("--no-depth", is_flag=True, help="classical: ignore depth maps.")
 @click.option("--min-part-area", type=click.FloatRange(0, 1), default=None,
               help="Parts smaller than this fraction of the foreground are absorbed by neighbours "

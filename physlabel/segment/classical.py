@@ -70,8 +70,10 @@ class ClassicalConfig:
     fragment_cost: float = 1.7
     work_side: int = 256  # views are segmented at most this many pixels a side
     # without depth (colour and texture only) the stronger colour terms of the earlier,
-    # colour-only segmenter do better (synth corpus: 0.58 vs 0.53 mean best-match IoU)
-    no_depth_threshold: float = 9.0
+    # colour-only segmenter do better (synth corpus: 0.58 vs 0.53 mean best-match IoU);
+    # threshold 12 rather than 9: 13-21 % fewer parts per ground-truth part at the same or
+    # a better best-match IoU on clean seeds 0, 7 and photo seeds 0, 3, 7 (docs/segment.md)
+    no_depth_threshold: float = 12.0
     no_depth_edge_weight: float = 0.6
     no_depth_texture_weight: float = 0.5
     no_depth_lightness_weight: float = 0.5
