@@ -30,6 +30,13 @@ def default_answer(body: dict[str, Any]) -> str:
     return json.dumps({"material": "plastic", "shore_scale": "D", "shore_min": 60, "shore_max": 70, "confidence": 0.9})
 
 
+class _Server(ThreadingHTTPServer):
+    # socketserver listens with a backlog of 5: 64 clients connecting at once overflow it and
+    # the refused SYNs are retried a second later, a stall no real server shows (uvicorn,
+    # under vLLM, listens with 2048)
+    request_queue_size = 1024
+
+
 class FakeVLMServer:
     def __init__(self, *, answer_fn: Callable[[dict[str, Any]], str] = default_answer, delay_s: float = 0.0,
                  faults: Callable[[int], str | None] | None = None, slow_s: float = 0.5, hang_s: float = 3.0,
@@ -146,7 +153,7 @@ class FakeVLMServer:
                 self.end_headers()
                 self.wfile.write(payload)
 
-        self._httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self._httpd = _Server(("127.0.0.1", 0), Handler)
         self._httpd.daemon_threads = True
         self._thread = threading.Thread(target=self._httpd.serve_forever, daemon=True)
 
