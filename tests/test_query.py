@@ -305,3 +305,40 @@ def test_panels_read_the_foreground_file_only_where_it_reaches_beyond_the_parts(
     assert panels({"foreground": "segment/000.fg.png"}, wider) != exact
     # where segment recorded that the parts cover it, the file is not needed
     assert panels({"foreground": "segment/000.fg.png", "parts_cover_foreground": True}, wider) == exact
+
+
+def test_object_threads_share_one_client_and_cache(tmp_path, monkeypatch):
+    """The stage's object threads start together; they must build one backend, one client
+    (one pool of --concurrency requests in flight) and one cache connection between them,
+    however slowly a backend builds (a local model loading its weights)."""
+    import threading
+    import time
+
+    import physlabel.query.stage as stage_module
+
+    built = []
+    real_build = stage_module.build_backend
+
+    def slow_build(name, **options):
+        backend = real_build(name, **options)
+        built.append(backend)
+        time.sleep(0.05)  # every thread that saw no client yet is here now
+        return backend
+
+    ws = _ws(tmp_path, n=1, views=1)
+    stage = QueryStage(backend="mock")
+    monkeypatch.setattr(stage_module, "build_backend", slow_build)
+    start = threading.Barrier(6)
+    clients = []
+
+    def take():
+        start.wait()
+        clients.append(stage.client_for(ws))
+
+    threads = [threading.Thread(target=take) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(built) == 1
+    assert len({id(c) for c in clients}) == 1 and len({id(c.cache) for c in clients}) == 1

@@ -10,6 +10,7 @@ import collections
 import logging
 import socket
 import statistics
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -55,6 +56,7 @@ class VLMStage:
         self.backend_options = dict(backend_options or {})
         self.answer_retries = answer_retries
         self._client: VLMClient | None = None
+        self._client_lock = threading.Lock()
         self.identity = backend_identity(backend, self.backend_options)  # hashes local weights once
         if backend == "http":
             build_backend(backend, **self.backend_options)  # bad options fail before any object (no model here)
@@ -70,16 +72,20 @@ class VLMStage:
 
     @property
     def client(self) -> VLMClient:
-        if self._client is None:
-            backend = build_backend(self.backend_name, **self.backend_options)
-            self._client = VLMClient(backend, None, prompt_version=self.prompt_version,
-                                     answer_retries=self.answer_retries, identity=self.identity)
-        return self._client
+        # The object threads start together: one of them builds the backend (a local model
+        # loads its weights once) and the client whose pool bounds the requests in flight.
+        with self._client_lock:
+            if self._client is None:
+                backend = build_backend(self.backend_name, **self.backend_options)
+                self._client = VLMClient(backend, None, prompt_version=self.prompt_version,
+                                         answer_retries=self.answer_retries, identity=self.identity)
+            return self._client
 
     def client_for(self, ws: Workspace) -> VLMClient:
         client = self.client
-        if client.cache is None:
-            client.cache = CallCache(cache_path(ws))
+        with self._client_lock:
+            if client.cache is None:
+                client.cache = CallCache(cache_path(ws))
         return client
 
     def preflight(self) -> None:
@@ -98,7 +104,12 @@ class VLMStage:
     def __getstate__(self):
         state = dict(self.__dict__)
         state["_client"] = None  # each process builds its own backend and cache connection
+        del state["_client_lock"]
         return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._client_lock = threading.Lock()
 
 
 class QueryStage(VLMStage):
