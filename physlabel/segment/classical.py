@@ -72,7 +72,7 @@ class ClassicalConfig:
     # without depth (colour and texture only) the stronger colour terms of the earlier,
     # colour-only segmenter do better (synth corpus: 0.58 vs 0.53 mean best-match IoU);
     # threshold 12 rather than 9: 13-21 % fewer parts per ground-truth part at the same or
-    # a better best-match IoU on clean seeds 0, 7 and photo seeds 0, 3, 7 (docs/segment.md)
+    # a better best-match IoU on clean seeds 0, 3, 7 and photo seeds 0, 3, 7 (docs/segment.md)
     no_depth_threshold: float = 12.0
     no_depth_edge_weight: float = 0.6
     no_depth_texture_weight: float = 0.5
