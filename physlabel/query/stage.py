@@ -104,7 +104,7 @@ class VLMStage:
     def __getstate__(self):
         state = dict(self.__dict__)
         state["_client"] = None  # each process builds its own backend and cache connection
-        del state["_client_lock"]
+        state.pop("_client_lock", None)  # a lock does not pickle; __setstate__ makes a new one
         return state
 
     def __setstate__(self, state):
