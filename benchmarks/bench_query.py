@@ -30,6 +30,7 @@ each part is one call (the figures say so: calls = parts).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing
 import os
@@ -104,6 +105,19 @@ def _warm_worker(_: int) -> None:
     time.sleep(0.5)
 
 
+@contextlib.contextmanager
+def mock_server(delay: float):
+    """(process, URL) of the loopback mock server answering `delay` s after each request
+    arrives; in its own process, as a real server would be, so its CPU is counted apart."""
+    server = subprocess.Popen([sys.executable, "-m", "physlabel.vlm.fake_server", "--delay", str(delay),
+                               "--model", "bench"], stdout=subprocess.PIPE, text=True)
+    try:
+        yield server, server.stdout.readline().strip()
+    finally:
+        server.kill()
+        server.wait()
+
+
 def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) -> dict:
     from physlabel.query.panel_pool import panel_pool
     from physlabel.stages.executors import usable_cpus
@@ -114,11 +128,7 @@ def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) ->
     workers = usable_cpus()
     pool = panel_pool(workers)  # started and imported before the clock: a long run pays this once
     list(pool.map(_warm_worker, range(workers)))
-    # The server runs in its own process, as a real one would; its CPU is counted apart.
-    server = subprocess.Popen([sys.executable, "-m", "physlabel.vlm.fake_server", "--delay", str(delay),
-                               "--model", "bench"], stdout=subprocess.PIPE, text=True)
-    try:
-        url = server.stdout.readline().strip()
+    with mock_server(delay) as (server, url):
         stage = _real_path_stage()(backend="http", panel_workers=workers,
                                    backend_options={"url": url, "model": "bench", "concurrency": in_flight})
         server_cpu0 = _process_cpu_s(server.pid)
@@ -132,9 +142,6 @@ def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) ->
         server_cpu = _process_cpu_s(server.pid) - server_cpu0
         stats = Transport(connect_timeout=5, read_timeout=5).request("GET", url + "/_stats", headers={})
         server_span = json.loads(stats.data)["span_s"]  # the server's busy span: first request to last answer
-    finally:
-        server.kill()
-        server.wait()
     client_cpu = sum(getattr(b, k) - getattr(a, k) for a, b in ((self0, self1), (kids0, kids1))
                      for k in ("ru_utime", "ru_stime")) - workers_cpu0
     made, parts = ws.read_report("query")["calls_made"], parts_in(ws)
@@ -161,10 +168,7 @@ def http_only_run(in_flight: int, delay: float, requests: int, image_bytes: int 
     prompt = render("query_v1", vocabulary="\n".join(f"- {m}" for m in vocabulary))
     rng = np.random.default_rng(0)
     images = [EncodedImage.of(rng.bytes(image_bytes)) for _ in range(requests)]
-    server = subprocess.Popen([sys.executable, "-m", "physlabel.vlm.fake_server", "--delay", str(delay),
-                               "--model", "bench"], stdout=subprocess.PIPE, text=True)
-    try:
-        url = server.stdout.readline().strip()
+    with mock_server(delay) as (server, url):
         client = VLMClient(HttpBackend(url=url, model="bench", concurrency=in_flight), None, prompt_version="query_v1")
         schema = part_schema(vocabulary)
         server_cpu0, cpu0, t0 = _process_cpu_s(server.pid), time.process_time(), time.perf_counter()
@@ -173,9 +177,6 @@ def http_only_run(in_flight: int, delay: float, requests: int, image_bytes: int 
         failed = sum(f.result().text is None for f in futures)
         seconds, cpu = time.perf_counter() - t0, time.process_time() - cpu0
         server_cpu = _process_cpu_s(server.pid) - server_cpu0
-    finally:
-        server.kill()
-        server.wait()
     return {"in_flight": in_flight, "requests": requests, "failed": failed, "seconds": seconds,
             "efficiency": requests / seconds / (in_flight / delay), "client_cpu_ms": 1000 * cpu / requests,
             "server_cpu_ms": 1000 * server_cpu / requests}
