@@ -10,7 +10,8 @@ each part is one call (the figures say so: calls = parts).
 1. CPU per part: the stage in this process (no panel workers) against a backend that
    answers at once (a mock, FixedAnswer): reading the views, composing and encoding the
    three panels, validation, the cache and the records, as process CPU seconds per part
-   (one OpenCV thread, as in the panel workers).
+   (one OpenCV thread, as in the panel workers). Second of two passes, each on a fresh
+   workspace and cache: the first also pays the start, which it reports apart.
 2. Concurrency: against the loopback mock server (physlabel.vlm.fake_server, its own
    process, answering every request after --delay s) with N requests in flight. Offered
    = N / delay parts/s (the ideal); achieved = calls / seconds, over two spans: the whole
@@ -76,20 +77,27 @@ def parts_in(ws) -> int:
 
 
 def cpu_per_part(template: Path, dest: Path) -> dict:
+    """Two passes over fresh copies of the workspace in this process: the first pays the
+    start (imports, OpenCV's first calls, the cache's connection), the second is the rate a
+    long run keeps up, as in bench_rasterize."""
     from physlabel.stages.runner import run_stage
     from physlabel.vlm.client import VLMClient
 
     import cv2
 
     cv2.setNumThreads(1)  # as in the panel workers: our work, not OpenCV's thread pool
-    ws = fresh_workspace(template, dest)
-    stage = _real_path_stage()(backend="mock", panel_workers=0)
-    stage._client = VLMClient(FixedAnswer(), None, prompt_version=stage.prompt_version)
-    cpu0, t0 = time.process_time(), time.perf_counter()
-    run_stage(ws, stage, progress=False)
-    cpu, wall = time.process_time() - cpu0, time.perf_counter() - t0
+    passes = []
+    for _ in range(2):
+        ws = fresh_workspace(template, dest)
+        stage = _real_path_stage()(backend="mock", panel_workers=0)
+        stage._client = VLMClient(FixedAnswer(), None, prompt_version=stage.prompt_version)
+        cpu0, t0 = time.process_time(), time.perf_counter()
+        run_stage(ws, stage, progress=False)
+        passes.append((time.process_time() - cpu0, time.perf_counter() - t0))
     n = parts_in(ws)
-    return {"parts": n, "cpu_ms_per_part": 1000 * cpu / n, "wall_ms_per_part": 1000 * wall / n}
+    (first_cpu, _), (cpu, wall) = passes
+    return {"parts": n, "cpu_ms_per_part": 1000 * cpu / n, "wall_ms_per_part": 1000 * wall / n,
+            "first_pass_cpu_ms_per_part": 1000 * first_cpu / n}
 
 
 def _process_cpu_s(pid: int) -> float:
@@ -205,7 +213,8 @@ def main() -> None:
         cpu = cpu_per_part(tmp / "template", tmp / "ws")
         print(f"our CPU per part: {cpu['cpu_ms_per_part']:.2f} ms ({cpu['wall_ms_per_part']:.2f} ms wall) over "
               f"{cpu['parts']} parts: views, panels, encoding, validation, cache, records at "
-              f"{args.size}x{args.size}, {args.view_format} views (target <= 2 ms)")
+              f"{args.size}x{args.size}, {args.view_format} views (target <= 2 ms; a first pass, "
+              f"the start included: {cpu['first_pass_cpu_ms_per_part']:.2f} ms)")
         runs = [concurrency_run(tmp / "template", tmp / "ws", n, args.delay) for n in args.in_flight]
     print(f"{'in flight':>9} {'offered/s':>10} {'achieved/s':>11} {'efficiency':>10} {'steady/s':>9} {'steady eff':>10} "
           f"{'client cores':>12} {'server cores':>12} {'calls':>6} {'parts':>6}")

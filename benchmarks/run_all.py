@@ -85,8 +85,11 @@ def rows(name: str, f) -> list[tuple[str, str, str, str]]:
         return out
     if name == "query":
         runs = {r["in_flight"]: r for r in f["runs"]}
-        out = [(f"our CPU per part ({f['view_format']} views, 1 process)", f"{f['cpu']['cpu_ms_per_part']:.2f} ms",
+        out = [(f"our CPU per part ({f['view_format']} views, 1 process; second pass)", f"{f['cpu']['cpu_ms_per_part']:.2f} ms",
                 "<= 2 ms", check(f["cpu"]["cpu_ms_per_part"] <= 2))]
+        if "first_pass_cpu_ms_per_part" in f["cpu"]:
+            out.append(("our CPU per part of a first pass, start included", f"{f['cpu']['first_pass_cpu_ms_per_part']:.2f} ms",
+                        "reported", ""))
         for n, r in runs.items():
             target = {16: 0.95, 64: 0.90}.get(n)
             # judged over the server's busy span (what a long run keeps up); the whole stage's

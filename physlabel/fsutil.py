@@ -57,7 +57,26 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 
 def atomic_write_json(path: str | Path, obj: Any) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=False, allow_nan=False) + "\n")
+    atomic_write_text(path, dumps_lines(obj) + "\n")
+
+
+def dumps_lines(obj: Any) -> str:
+    """JSON with each key of a top-level object on its own line, and each item of a list
+    or object there (a record's answers, views, parts) on a line of its own: as readable
+    and as diff- and grep-friendly as an indented file, but written by json's C encoder,
+    which `indent` turns off (the pure-Python one took about 1 ms for a 12-part query record)."""
+    dump = lambda value: json.dumps(value, allow_nan=False)
+    if not isinstance(obj, dict) or not obj or not all(isinstance(k, str) for k in obj):
+        return dump(obj)
+
+    def member(value: Any) -> str:
+        if isinstance(value, list) and value:
+            return "[\n" + ",\n".join(f"  {dump(item)}" for item in value) + "\n ]"
+        if isinstance(value, dict) and value and all(isinstance(k, str) for k in value):
+            return "{\n" + ",\n".join(f"  {dump(k)}: {dump(v)}" for k, v in value.items()) + "\n }"
+        return dump(value)
+
+    return "{\n" + ",\n".join(f" {dump(key)}: {member(value)}" for key, value in obj.items()) + "\n}"
 
 
 def read_json(path: str | Path) -> Any:

@@ -159,10 +159,15 @@ def part_ids_in(parts: np.ndarray) -> list[int]:
     return [i for i in ids_in(parts) if i > 0]
 
 
-# Id maps are piecewise constant: run-length deflate on unfiltered rows is 4x faster to
-# write and 15x faster to read than the default filters, and smaller (benchmarks/bench_rasterize.py).
-_LABEL_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
-              cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+# Id maps are piecewise constant: unfiltered rows, deflated at level 3. Most of a row
+# repeats the row above, and zlib's default matching finds that copy one row back, which
+# inflate copies in word-sized steps; the run-length strategy (every match one byte back,
+# copied a byte at a time) made files about 40 % smaller (3 kB against 1.8 kB at 512 px)
+# but 2.7x as slow to read, and every map is read more often than written (query, refine,
+# rasterize, each training epoch). OpenCV's default (adaptive filters) reads 4.8x as slow
+# (python benchmarks/bench_label_png.py).
+_LABEL_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 3, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
+              cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_DEFAULT]
 
 
 def is_plain_8bit_png(data: bytes) -> bool:
