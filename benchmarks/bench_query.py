@@ -27,6 +27,9 @@ each part is one call (the figures say so: calls = parts).
    as the panel workers hand them over) sent through the cached client without a cache:
    client and server CPU per request and the efficiency when nothing but requests is
    made. Set beside 2., it shows whether the requests or the panels limit a run.
+4. CPU per part with every core busy: 1. in as many processes at once as there are CPUs,
+   each on its own copy. The ratio to 1. is how far this machine's cores scale, which
+   bounds 2. once the panels fill every core (run right after 1.).
 """
 from __future__ import annotations
 
@@ -98,6 +101,19 @@ def cpu_per_part(template: Path, dest: Path) -> dict:
     (first_cpu, _), (cpu, wall) = passes
     return {"parts": n, "cpu_ms_per_part": 1000 * cpu / n, "wall_ms_per_part": 1000 * wall / n,
             "first_pass_cpu_ms_per_part": 1000 * first_cpu / n}
+
+
+def cpu_per_part_all_cores(template: Path, tmp: Path, processes: int) -> dict:
+    """cpu_per_part in `processes` processes at once, each on its own copy: what a part
+    costs when every core is busy, as in the concurrency runs (the cores share caches and
+    memory bandwidth, and on a VM maybe more). Their ratio to the one-process figure is
+    how far this machine's cores scale."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")) as pool:
+        results = list(pool.map(cpu_per_part, [template] * processes,
+                                [tmp / f"ws-core{i}" for i in range(processes)]))
+    return {"processes": processes, "cpu_ms_per_part": [r["cpu_ms_per_part"] for r in results]}
 
 
 def _process_cpu_s(pid: int) -> float:
@@ -215,6 +231,13 @@ def main() -> None:
               f"{cpu['parts']} parts: views, panels, encoding, validation, cache, records at "
               f"{args.size}x{args.size}, {args.view_format} views (target <= 2 ms; a first pass, "
               f"the start included: {cpu['first_pass_cpu_ms_per_part']:.2f} ms)")
+        from physlabel.stages.executors import usable_cpus
+
+        all_cores = cpu_per_part_all_cores(tmp / "template", tmp, usable_cpus())
+        each = all_cores["cpu_ms_per_part"]
+        print(f"our CPU per part with all {all_cores['processes']} cores busy (as many processes at once): "
+              f"{', '.join(f'{v:.2f}' for v in each)} ms, {sum(each) / len(each) / cpu['cpu_ms_per_part']:.2f}x "
+              "the one-process figure")
         runs = [concurrency_run(tmp / "template", tmp / "ws", n, args.delay) for n in args.in_flight]
     print(f"{'in flight':>9} {'offered/s':>10} {'achieved/s':>11} {'efficiency':>10} {'steady/s':>9} {'steady eff':>10} "
           f"{'client cores':>12} {'server cores':>12} {'calls':>6} {'parts':>6}")
@@ -232,7 +255,7 @@ def main() -> None:
               f"{r['client_cpu_ms']:.2f} ms and server {r['server_cpu_ms']:.2f} ms CPU per request "
               f"({r['requests']} requests, {r['failed']} failed)")
     if args.json_out:
-        Path(args.json_out).write_text(json.dumps({"cpu": cpu, "runs": runs, "cpus": os.cpu_count(),
+        Path(args.json_out).write_text(json.dumps({"cpu": cpu, "all_cores": all_cores, "runs": runs, "cpus": os.cpu_count(),
                                                    "view_format": args.view_format, "http_only": http_only}))
 
 

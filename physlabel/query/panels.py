@@ -62,12 +62,16 @@ class PanelComposer:
         obj = foreground if foreground is not None else parts > 0
         self.obj_square = _square(_bbox(obj | (parts > 0)), parts.shape, 0.05)
         self.whole = _crop(bgr, self.obj_square, panel)
-        self.first = self.whole.copy()
-        self.first[:, panel - SEPARATOR:] = 255
         self.dimmed = cv2.convertScaleAbs(self.whole, alpha=DIM, beta=255 * (1 - DIM) * 0.3)
+        # both with the separator in place, so neither needs a copy to be encoded or restored
+        # from: the highlighted panel's part pixels come from `whole` and its separator is
+        # whitened after each part anyway
+        self.whole[:, panel - SEPARATOR:] = 255
+        self.dimmed[:, panel - SEPARATOR:] = 255
+        self.first = self.whole
         self.small_parts = _crop(self.parts, self.obj_square, panel, fill=0, interpolation=cv2.INTER_NEAREST)
         # the highlighted panel, reused: only the last part's box is restored
-        self.highlighted = self._unhighlighted()
+        self.highlighted = self.dimmed.copy()
         self._dirty: tuple[int, int, int, int] | None = None  # the box the last part changed
         self._changed: tuple[int, int] | None = None  # rows (y0, y1) of the highlighted panel the current part changed
         self._thickness = max(1, panel // 150)
@@ -89,7 +93,6 @@ class PanelComposer:
         if self._dirty is not None:
             x0, y0, x1, y1 = self._dirty
             highlighted[y0:y1, x0:x1] = self.dimmed[y0:y1, x0:x1]
-            highlighted[y0:y1, p - SEPARATOR:] = 255
         small = self.small_parts == part_id
         box = _bbox(small)
         self._changed = None
@@ -121,7 +124,7 @@ class PanelComposer:
         if fmt != "jpeg" or p % MCU:
             return _encode_bgr(np.hstack([self.first, highlighted, crop]), fmt, quality)
         if quality not in self._first_rows:
-            self._first_rows[quality] = encode_rows(self.first, p, quality), encode_rows(self._unhighlighted(), p, quality)
+            self._first_rows[quality] = encode_rows(self.first, p, quality), encode_rows(self.dimmed, p, quality)
         first, dimmed = self._first_rows[quality]
         runs = dimmed.runs
         if self._changed is not None:
@@ -129,12 +132,6 @@ class PanelComposer:
             runs = runs[:r0] + encode_rows(highlighted[r0 * MCU:r1 * MCU], p, quality).runs + runs[r1:]
         spliced = JpegRows(header=dimmed.header, width_at=dimmed.width_at, runs=runs)
         return splice([first, spliced, encode_rows(crop, p, quality)], [1, 1, 1]), "image/jpeg"
-
-    def _unhighlighted(self) -> np.ndarray:
-        """The highlighted panel with no part highlighted: dimmed, with the separator."""
-        base = self.dimmed.copy()
-        base[:, self.panel - SEPARATOR:] = 255
-        return base
 
 
 def compose_panels(rgb: np.ndarray, parts: np.ndarray, part_id: int, **kw) -> np.ndarray:
