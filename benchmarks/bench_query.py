@@ -10,8 +10,9 @@ each part is one call (the figures say so: calls = parts).
 1. CPU per part: the stage in this process (no panel workers) against a backend that
    answers at once (a mock, FixedAnswer): reading the views, composing and encoding the
    three panels, validation, the cache and the records, as process CPU seconds per part
-   (one OpenCV thread, as in the panel workers). Second of two passes, each on a fresh
-   workspace and cache: the first also pays the start, which it reports apart.
+   (one OpenCV thread, as in the panel workers). The median of three passes after a
+   first one (which also pays the start, reported apart), each on a fresh workspace and
+   cache.
 2. Concurrency: against the loopback mock server (physlabel.vlm.fake_server, its own
    process, answering every request after --delay s) with N requests in flight. Offered
    = N / delay parts/s (the ideal); achieved = calls / seconds, over two spans: the whole
@@ -79,10 +80,11 @@ def parts_in(ws) -> int:
     return sum(len(r["answers"]) for _, r in ws.iter_records("query"))
 
 
-def cpu_per_part(template: Path, dest: Path) -> dict:
-    """Two passes over fresh copies of the workspace in this process: the first pays the
-    start (imports, OpenCV's first calls, the cache's connection), the second is the rate a
-    long run keeps up, as in bench_rasterize."""
+def cpu_per_part(template: Path, dest: Path, warm_passes: int = 3) -> dict:
+    """A first pass, then `warm_passes` more, each over a fresh copy of the workspace, in
+    this process: the first also pays the start (imports, OpenCV's first calls, the
+    cache's connection); the median of the others is the rate a long run keeps up (this
+    project's shared machines move by a third within minutes: the spread is reported)."""
     from physlabel.stages.runner import run_stage
     from physlabel.vlm.client import VLMClient
 
@@ -90,7 +92,7 @@ def cpu_per_part(template: Path, dest: Path) -> dict:
 
     cv2.setNumThreads(1)  # as in the panel workers: our work, not OpenCV's thread pool
     passes = []
-    for _ in range(2):
+    for _ in range(1 + warm_passes):
         ws = fresh_workspace(template, dest)
         stage = _real_path_stage()(backend="mock", panel_workers=0)
         stage._client = VLMClient(FixedAnswer(), None, prompt_version=stage.prompt_version)
@@ -98,9 +100,11 @@ def cpu_per_part(template: Path, dest: Path) -> dict:
         run_stage(ws, stage, progress=False)
         passes.append((time.process_time() - cpu0, time.perf_counter() - t0))
     n = parts_in(ws)
-    (first_cpu, _), (cpu, wall) = passes
+    warm = sorted(passes[1:])
+    cpu, wall = warm[len(warm) // 2]
     return {"parts": n, "cpu_ms_per_part": 1000 * cpu / n, "wall_ms_per_part": 1000 * wall / n,
-            "first_pass_cpu_ms_per_part": 1000 * first_cpu / n}
+            "warm_cpu_ms_per_part": [1000 * c / n for c, _ in passes[1:]],
+            "first_pass_cpu_ms_per_part": 1000 * passes[0][0] / n}
 
 
 def cpu_per_part_all_cores(template: Path, tmp: Path, processes: int) -> dict:
@@ -112,7 +116,7 @@ def cpu_per_part_all_cores(template: Path, tmp: Path, processes: int) -> dict:
 
     with ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")) as pool:
         results = list(pool.map(cpu_per_part, [template] * processes,
-                                [tmp / f"ws-core{i}" for i in range(processes)]))
+                                [tmp / f"ws-core{i}" for i in range(processes)], [1] * processes))
     return {"processes": processes, "cpu_ms_per_part": [r["cpu_ms_per_part"] for r in results]}
 
 
@@ -229,8 +233,9 @@ def main() -> None:
         cpu = cpu_per_part(tmp / "template", tmp / "ws")
         print(f"our CPU per part: {cpu['cpu_ms_per_part']:.2f} ms ({cpu['wall_ms_per_part']:.2f} ms wall) over "
               f"{cpu['parts']} parts: views, panels, encoding, validation, cache, records at "
-              f"{args.size}x{args.size}, {args.view_format} views (target <= 2 ms; a first pass, "
-              f"the start included: {cpu['first_pass_cpu_ms_per_part']:.2f} ms)")
+              f"{args.size}x{args.size}, {args.view_format} views (target <= 2 ms): the median of "
+              f"{len(cpu['warm_cpu_ms_per_part'])} passes ({', '.join(f'{v:.2f}' for v in cpu['warm_cpu_ms_per_part'])}"
+              f" ms) after a first one, the start included ({cpu['first_pass_cpu_ms_per_part']:.2f} ms)")
         from physlabel.stages.executors import usable_cpus
 
         all_cores = cpu_per_part_all_cores(tmp / "template", tmp, usable_cpus())

@@ -85,8 +85,10 @@ def rows(name: str, f) -> list[tuple[str, str, str, str]]:
         return out
     if name == "query":
         runs = {r["in_flight"]: r for r in f["runs"]}
-        out = [(f"our CPU per part ({f['view_format']} views, 1 process; second pass)", f"{f['cpu']['cpu_ms_per_part']:.2f} ms",
-                "<= 2 ms", check(f["cpu"]["cpu_ms_per_part"] <= 2))]
+        warm = f["cpu"].get("warm_cpu_ms_per_part", [])
+        spread = f" ({min(warm):.2f}-{max(warm):.2f})" if len(warm) > 1 else ""
+        out = [(f"our CPU per part ({f['view_format']} views, 1 process; median of {len(warm) or 1} passes after a first)",
+                f"{f['cpu']['cpu_ms_per_part']:.2f} ms{spread}", "<= 2 ms", check(f["cpu"]["cpu_ms_per_part"] <= 2))]
         if "all_cores" in f:  # how far the cores scale: what bounds the runs with many in flight
             each = f["all_cores"]["cpu_ms_per_part"]
             out.append((f"our CPU per part with all {f['all_cores']['processes']} cores busy (1 process each)",

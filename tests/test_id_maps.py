@@ -34,3 +34,23 @@ def test_the_label_png_keeps_the_ids_and_their_dtype(tmp_path):
     path.write_bytes(write_label_png(ids))
     assert (read_label_png(path) == ids).all()
     assert read_label_png(path, stored_dtype=True).dtype == np.uint16
+
+
+@pytest.mark.parametrize("top", [200, 3000])
+def test_another_decoder_reads_the_label_png_as_written(top):
+    """Pillow, a decoder other than the OpenCV that wrote it, reads the same ids; a map
+    below 256 ids is the plain 8-bit greyscale PNG rasterize reuses as the index PNG."""
+    import io
+
+    from PIL import Image
+
+    from physlabel.imageio import is_plain_8bit_png
+
+    rng = np.random.default_rng(top)
+    ids = np.zeros((120, 90), np.int32)
+    for value in rng.choice(np.arange(1, top + 1), 12, replace=False):
+        y, x = rng.integers(0, 110, 2)
+        ids[y:y + 15, x:x + 9] = value
+    data = write_label_png(ids)
+    assert (np.asarray(Image.open(io.BytesIO(data))).astype(np.int32) == ids).all()
+    assert is_plain_8bit_png(data) == (ids.max() < 256)
