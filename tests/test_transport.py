@@ -92,3 +92,48 @@ def test_a_cut_off_answer_a_silent_server_and_no_server_are_errors():
     free.close()  # nothing listens there now
     with pytest.raises(ConnectionRefused):
         transport.request("GET", f"http://127.0.0.1:{port}/v1/models", headers={})
+
+
+# Answers as real servers frame them (uvicorn, Go's net/http, llama.cpp's httplib send
+# Content-Length; streaming and some proxies send chunks; HTTP/1.0 proxies close instead).
+FRAMINGS = {
+    "chunked, with a chunk extension and a trailer":
+        (b"HTTP/1.1 200 OK\r\nTransfer-Encoding: chunked\r\nretry-after: 3\r\n\r\n"
+         b"4;x=y\r\n{\"a\"\r\n5\r\n: 12}\r\n0\r\nX-Trailer: t\r\n\r\n", True),
+    "an interim 100 Continue first":
+        (b"HTTP/1.1 100 Continue\r\n\r\nHTTP/1.1 200 OK\r\nContent-Length: 9\r\nRetry-After: 3\r\n\r\n{\"a\": 12}", True),
+    "Connection: close":
+        (b"HTTP/1.1 200 OK\r\nContent-Length: 9\r\nConnection: close\r\nRetry-After: 3\r\n\r\n{\"a\": 12}", False),
+    "HTTP/1.0, no length: the body runs to the close":
+        (b"HTTP/1.0 200 OK\r\nRetry-After: 3\r\n\r\n{\"a\": 12}", False),
+}
+
+
+@pytest.mark.parametrize("framing", FRAMINGS)
+def test_answers_framed_every_way_servers_frame_them(framing):
+    answer, keeps = FRAMINGS[framing]
+    requests: list[bytes] = []
+
+    def serve(conn, _):
+        while head := _read_request(conn):
+            requests.append(head)
+            conn.sendall(answer)
+            if not keeps:
+                conn.close()
+                return
+
+    url, accepted = _serve(serve)
+    transport = Transport(connect_timeout=2, read_timeout=5)
+    for _ in range(2):
+        resp = transport.request("POST", url, body=b"{}", headers={"Authorization": "Bearer k"})
+        assert (resp.status, resp.data, resp.headers.get("RETRY-AFTER")) == (200, b'{"a": 12}', "3")
+    assert len(accepted) == (1 if keeps else 2)  # kept alive only when the answer allows it
+    head = requests[0].split(b"\r\n")
+    assert head[0] == b"POST /v1/chat/completions HTTP/1.1"
+    assert b"Host: " + url.split("/")[2].encode() in head and b"Content-Length: 2" in head
+
+
+def test_a_header_with_a_line_break_is_refused_before_sending():
+    url, accepted = _serve(lambda conn, _: conn.close())
+    with pytest.raises(ValueError, match="line break"):
+        Transport(connect_timeout=2, read_timeout=1).request("GET", url, headers={"X-Key": "a\r\nX-Evil: 1"})
