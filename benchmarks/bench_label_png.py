@@ -6,9 +6,8 @@ Id maps (part maps, foreground masks, the shards' index maps) are written once a
 query, refine, rasterize and every training epoch. The maps here are `physlabel synth`'s
 ground-truth part maps and, separately, what `physlabel segment` (the classical segmenter)
 makes of the same views: its part maps and foreground masks. Each setting must decode to
-the same array. Times are process CPU per map,
-the best of several passes over all maps, one OpenCV thread; ratios are against the
-setting `write_label_png` uses.
+the same array. Times are process CPU per map, the best of several passes over all maps,
+one OpenCV thread; ratios are against the setting `write_label_png` uses.
 """
 from __future__ import annotations
 
@@ -22,10 +21,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from physlabel.imageio import _LABEL_PNG, read_label_png
+
+OURS = "ours: unfiltered, deflate level 3"
 SETTINGS = {  # name -> cv2.imencode params
-    "unfiltered, deflate level 3 (ours)": [cv2.IMWRITE_PNG_COMPRESSION, 3, cv2.IMWRITE_PNG_FILTER,
-                                           cv2.IMWRITE_PNG_FILTER_NONE, cv2.IMWRITE_PNG_STRATEGY,
-                                           cv2.IMWRITE_PNG_STRATEGY_DEFAULT],
+    OURS: _LABEL_PNG,
     "unfiltered, deflate level 1": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER,
                                     cv2.IMWRITE_PNG_FILTER_NONE, cv2.IMWRITE_PNG_STRATEGY,
                                     cv2.IMWRITE_PNG_STRATEGY_DEFAULT],
@@ -55,10 +55,8 @@ def main() -> None:
     ap.add_argument("--passes", type=int, default=7)
     args = ap.parse_args()
 
-    from physlabel.imageio import _LABEL_PNG, read_label_png
     from physlabel.synth import synthesize
 
-    assert _LABEL_PNG == SETTINGS["unfiltered, deflate level 3 (ours)"], "update SETTINGS to write_label_png's"
     cv2.setNumThreads(1)
     with tempfile.TemporaryDirectory() as tmp:
         src, ws = Path(tmp) / "src", Path(tmp) / "ws"
@@ -85,10 +83,11 @@ def table(maps: list[np.ndarray], passes: int) -> None:
         rows[name] = (np.mean([len(d) for d in data]),
                       best_ms(lambda m: cv2.imencode(".png", m, params), maps, passes),
                       best_ms(lambda d: cv2.imdecode(np.frombuffer(d, np.uint8), cv2.IMREAD_UNCHANGED), data, passes))
-    ours = rows["unfiltered, deflate level 3 (ours)"]
+    ours = rows[OURS]
     print(f"  {'setting':38s} {'bytes':>7} {'encode ms':>9} {'decode ms':>9} {'decode / ours':>13}")
     for name, (size, enc, dec) in rows.items():
         print(f"  {name:38s} {size:7.0f} {enc:9.3f} {dec:9.3f} {dec / ours[2]:13.2f}")
+
 
 if __name__ == "__main__":
     main()

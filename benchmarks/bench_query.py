@@ -117,7 +117,8 @@ def cpu_per_part_all_cores(template: Path, tmp: Path, processes: int) -> dict:
     with ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("spawn")) as pool:
         results = list(pool.map(cpu_per_part, [template] * processes,
                                 [tmp / f"ws-core{i}" for i in range(processes)], [1] * processes))
-    return {"processes": processes, "cpu_ms_per_part": [r["cpu_ms_per_part"] for r in results]}
+    each = [r["cpu_ms_per_part"] for r in results]
+    return {"processes": processes, "cpu_ms_per_part": each, "mean_cpu_ms_per_part": sum(each) / len(each)}
 
 
 def _process_cpu_s(pid: int) -> float:
@@ -225,6 +226,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from physlabel.ingest import ingest
+    from physlabel.stages.executors import usable_cpus
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -236,13 +238,11 @@ def main() -> None:
               f"{args.size}x{args.size}, {args.view_format} views (target <= 2 ms): the median of "
               f"{len(cpu['warm_cpu_ms_per_part'])} passes ({', '.join(f'{v:.2f}' for v in cpu['warm_cpu_ms_per_part'])}"
               f" ms) after a first one, the start included ({cpu['first_pass_cpu_ms_per_part']:.2f} ms)")
-        from physlabel.stages.executors import usable_cpus
-
         all_cores = cpu_per_part_all_cores(tmp / "template", tmp, usable_cpus())
-        each = all_cores["cpu_ms_per_part"]
+        all_cores["ratio_to_one_process"] = all_cores["mean_cpu_ms_per_part"] / cpu["cpu_ms_per_part"]
         print(f"our CPU per part with all {all_cores['processes']} cores busy (as many processes at once): "
-              f"{', '.join(f'{v:.2f}' for v in each)} ms, {sum(each) / len(each) / cpu['cpu_ms_per_part']:.2f}x "
-              "the one-process figure")
+              f"{', '.join(f'{v:.2f}' for v in all_cores['cpu_ms_per_part'])} ms, "
+              f"{all_cores['ratio_to_one_process']:.2f}x the one-process figure")
         runs = [concurrency_run(tmp / "template", tmp / "ws", n, args.delay) for n in args.in_flight]
     print(f"{'in flight':>9} {'offered/s':>10} {'achieved/s':>11} {'efficiency':>10} {'steady/s':>9} {'steady eff':>10} "
           f"{'client cores':>12} {'server cores':>12} {'calls':>6} {'parts':>6}")

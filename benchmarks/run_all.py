@@ -90,10 +90,9 @@ def rows(name: str, f) -> list[tuple[str, str, str, str]]:
         out = [(f"our CPU per part ({f['view_format']} views, 1 process; median of {len(warm) or 1} passes after a first)",
                 f"{f['cpu']['cpu_ms_per_part']:.2f} ms{spread}", "<= 2 ms", check(f["cpu"]["cpu_ms_per_part"] <= 2))]
         if "all_cores" in f:  # how far the cores scale: what bounds the runs with many in flight
-            each = f["all_cores"]["cpu_ms_per_part"]
-            out.append((f"our CPU per part with all {f['all_cores']['processes']} cores busy (1 process each)",
-                        f"{sum(each) / len(each):.2f} ms ({sum(each) / len(each) / f['cpu']['cpu_ms_per_part']:.2f}x)",
-                        "reported", ""))
+            cores = f["all_cores"]
+            out.append((f"our CPU per part with all {cores['processes']} cores busy (1 process each)",
+                        f"{cores['mean_cpu_ms_per_part']:.2f} ms ({cores['ratio_to_one_process']:.2f}x)", "reported", ""))
         if "first_pass_cpu_ms_per_part" in f["cpu"]:
             out.append(("our CPU per part of a first pass, start included", f"{f['cpu']['first_pass_cpu_ms_per_part']:.2f} ms",
                         "reported", ""))

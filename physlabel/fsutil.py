@@ -66,13 +66,15 @@ def dumps_lines(obj: Any) -> str:
     and as diff- and grep-friendly as an indented file, but written by json's C encoder,
     which `indent` turns off (the pure-Python one took about 1 ms for a 12-part query record)."""
     dump = lambda value: json.dumps(value, allow_nan=False)
-    if not isinstance(obj, dict) or not obj or not all(isinstance(k, str) for k in obj):
+    # objects with other keys are left to json, which turns them into strings its own way
+    str_keyed = lambda value: isinstance(value, dict) and value and all(isinstance(k, str) for k in value)
+    if not str_keyed(obj):
         return dump(obj)
 
     def member(value: Any) -> str:
         if isinstance(value, list) and value:
             return "[\n" + ",\n".join(f"  {dump(item)}" for item in value) + "\n ]"
-        if isinstance(value, dict) and value and all(isinstance(k, str) for k in value):
+        if str_keyed(value):
             return "{\n" + ",\n".join(f"  {dump(k)}: {dump(v)}" for k, v in value.items()) + "\n }"
         return dump(value)
 

@@ -68,7 +68,6 @@ class PanelComposer:
         # whitened after each part anyway
         self.whole[:, panel - SEPARATOR:] = 255
         self.dimmed[:, panel - SEPARATOR:] = 255
-        self.first = self.whole
         self.small_parts = _crop(self.parts, self.obj_square, panel, fill=0, interpolation=cv2.INTER_NEAREST)
         # the highlighted panel, reused: only the last part's box is restored
         self.highlighted = self.dimmed.copy()
@@ -112,7 +111,7 @@ class PanelComposer:
 
     def compose(self, part_id: int) -> np.ndarray:
         """panel x 3 panel x 3 uint8 RGB (a new array)."""
-        return cv2.cvtColor(np.hstack([self.first, *self._fill(part_id)]), cv2.COLOR_BGR2RGB)
+        return cv2.cvtColor(np.hstack([self.whole, *self._fill(part_id)]), cv2.COLOR_BGR2RGB)
 
     def encoded(self, part_id: int, fmt: str = "jpeg", quality: int = 90) -> tuple[bytes, str]:
         """The part's three-panel image, encoded: what the query stage sends. A JPEG of
@@ -122,9 +121,9 @@ class PanelComposer:
         highlighted, crop = self._fill(part_id)
         p = self.panel
         if fmt != "jpeg" or p % MCU:
-            return _encode_bgr(np.hstack([self.first, highlighted, crop]), fmt, quality)
+            return _encode_bgr(np.hstack([self.whole, highlighted, crop]), fmt, quality)
         if quality not in self._first_rows:
-            self._first_rows[quality] = encode_rows(self.first, p, quality), encode_rows(self.dimmed, p, quality)
+            self._first_rows[quality] = encode_rows(self.whole, p, quality), encode_rows(self.dimmed, p, quality)
         first, dimmed = self._first_rows[quality]
         runs = dimmed.runs
         if self._changed is not None:
