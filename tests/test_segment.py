@@ -310,6 +310,39 @@ def test_classical_groups_repeated_pieces_into_one_part():
     assert legs[0] == legs[2] and legs[1] == legs[3] and legs[0] != legs[1]
 
 
+def test_classical_groups_only_pieces_at_one_height():
+    """A chair of one finish: two back posts above the seat and four legs below it. The
+    legs are one part and the posts another (alike pieces at other heights are parts of
+    their own); without the row-overlap test all six pieces become one part."""
+    from physlabel.segment.classical import ClassicalConfig, segment_classical
+
+    rng = np.random.default_rng(0)
+    rgb = np.full((128, 128, 3), 245, np.uint8)
+    gt = np.zeros((128, 128), np.int32)
+    rgb[50:70, 4:124] = (200, 60, 50)  # the seat
+    gt[50:70, 4:124] = 1
+    for x in (10, 112):  # posts
+        rgb[5:50, x:x + 5] = (40, 90, 160)
+        gt[5:50, x:x + 5] = 2
+    for x in (10, 42, 80, 112):  # legs
+        rgb[70:116, x:x + 5] = (40, 90, 160)
+        gt[70:116, x:x + 5] = 3
+    rgb = np.clip(rgb.astype(np.int16) + rng.integers(-3, 4, rgb.shape), 0, 255).astype(np.uint8)
+    fg = gt > 0
+    post = PostConfig().for_backend("classical")
+    posts, legs = [(20, 12), (20, 114)], [(100, x + 2) for x in (10, 42, 80, 112)]
+
+    def pieces(cfg):
+        raw, scores = segment_classical(rgb, fg, None, cfg)
+        parts, _ = clean_part_map(raw, fg, post, scores)
+        return {parts[p] for p in posts}, {parts[p] for p in legs}, parts[60, 60]
+
+    p, l, seat = pieces(ClassicalConfig())
+    assert len(p) == 1 and len(l) == 1 and p != l and seat not in p | l
+    p, l, _ = pieces(ClassicalConfig(group_row_overlap=-1))
+    assert len(p | l) == 1
+
+
 def test_classical_keeps_different_blobs_apart():
     from physlabel.segment.classical import segment_classical
 

@@ -25,8 +25,8 @@
    (fragment_area) whose cheapest neighbour costs at most fragment_cost x the threshold
    (the pieces highlights, shadows and shading bands cut off a part in photos, while a
    small part of its own colour or behind a crease stays); then regions that do not touch
-   but look alike and have alike shapes (four legs) are grouped into one part, and so are
-   alike fragments (both below fragment_area) whatever their shapes.
+   but look alike, have alike shapes and stand at one height (four legs) are grouped into
+   one part, and so are alike fragments (both below fragment_area) whatever their shapes.
 The raw labels then go through the shared post-processing (postprocess.py).
 """
 from __future__ import annotations
@@ -92,6 +92,14 @@ class ClassicalConfig:
     group_slender_max_area: float = 0.3
     group_min_pixels: int = 0  # smaller pieces (fragments) are not grouped
     group_angle_deg: float = 30.0  # elongated pieces (elongation > 2) must be this parallel
+    # repeated pieces of one part stand at one height (legs, arms, a pot's handles, a shelf's
+    # sides), while alike parts of one finish at other heights are parts of their own (a
+    # chair's back posts above the seat and its legs below, the boards of a shelf): the
+    # pieces' row extents (mean +- sqrt(3) std of their rows: upright views) must overlap by
+    # this share of the shorter one (0: touch at least; 0.15 and 0.3 gave 0.001-0.004 more
+    # best-match IoU but photo seed 7 1.50 parts per gt part); fragments (below fragment_area)
+    # are exempt (with them in, every seed lost); < 0 disables
+    group_row_overlap: float = 0.0
 
     def colour_only(self) -> "ClassicalConfig":
         return replace(self, threshold=self.no_depth_threshold, edge_weight=self.no_depth_edge_weight,
@@ -374,6 +382,10 @@ class _Graph:
               & (np.abs(np.log(width[a] / width[b])) <= np.log(cfg.group_shape_ratio)))
         dth = np.abs(np.angle(np.exp(2j * (theta[a] - theta[b])))) / 2  # 0..pi/2
         ok &= (np.minimum(elong[a], elong[b]) < 2) | (dth <= np.radians(cfg.group_angle_deg))
+        if cfg.group_row_overlap >= 0:
+            half = np.sqrt(3 * np.maximum(cyy, 0.0))  # half the row extent of a uniform spread
+            overlap = np.minimum(my[a] + half[a], my[b] + half[b]) - np.maximum(my[a] - half[a], my[b] - half[b])
+            ok &= overlap >= cfg.group_row_overlap * 2 * np.minimum(half[a], half[b])
         # fragments (both below fragment_area) that look alike group whatever their shapes:
         # the arcs of a ring cut apart by an occluding part (a planter's saucer), a part's
         # shaded pieces; a small part of its own look differs in colour or texture
