@@ -139,3 +139,38 @@ def test_scene_depth_keeps_the_legs_under_a_table_but_not_an_object_behind_it():
     assert fg[part == 2].mean() > 0.85  # all four legs, the rear ones too
     assert _iou(fg, (part == 1) | (part == 2)) > 0.9
     assert not (fg & (part == 3)).any()
+
+
+def test_look_at_point_is_where_orbiting_cameras_look():
+    from physlabel.segment.geometry import look_at_point
+
+    centre = np.array([0.1, -0.2, 0.5])
+    orbit = [look_at(centre + [2 * np.cos(a), 2 * np.sin(a), 1.0], centre) for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)]
+    assert np.allclose(look_at_point(orbit), centre, atol=1e-6)
+    assert look_at_point(orbit[:1]) is None and look_at_point([None, None]) is None
+    # cameras side by side looking the same way (a sweep, not an orbit): no crossing
+    sweep = [look_at(np.array([x, -3.0, 1.0]), np.array([x, 0.0, 1.0])) for x in (0.0, 0.5, 1.0)]
+    assert look_at_point(sweep) is None
+    # one camera turned away from the others' point
+    away = look_at(np.array([2.0, 0.0, 1.0]), np.array([4.0, 1.0, 1.0]))
+    assert look_at_point(orbit[:3] + [away]) is None
+
+
+def test_scene_depth_takes_the_object_the_cameras_look_at_not_a_larger_occluder():
+    """A slim post that the cameras look at, behind a box standing in front of it that fills
+    the image centre more: the centre prior alone takes the box (a floor lamp behind clutter
+    in the photo corpus); the point the object's cameras look at picks the post."""
+    from physlabel.segment.foreground import depth_foreground
+    from physlabel.segment.geometry import world_to_camera
+
+    centre = np.array([0.0, 0.0, 0.5])
+    shapes = [(1, Solid(Box((0, 0, 0.5), (0.03, 0.03, 0.5)))),  # the object: a post
+              (2, Solid(Box((0.9, 0.12, 0.3), (0.1, 0.12, 0.3))))]  # a box in front of it
+    eye = np.array([2.4, 0.0, 1.3])
+    depth, part, K = _cast_scene(shapes, eye, centre, 22, 128)
+    assert (part == 1).any() and (part == 2).sum() > 2 * (part == 1).sum()
+    without = depth_foreground(depth, K)
+    assert (without & (part == 2)).sum() > 0.5 * (part == 2).sum()  # the occluder wins the centre
+    target = world_to_camera(centre, look_at(eye, centre))
+    fg = depth_foreground(depth, K, target=target)
+    assert _iou(fg, part == 1) > 0.8 and not (fg & (part == 2)).any()

@@ -191,9 +191,9 @@ def test_sam2_view_without_part_masks_is_flagged(tmp_path, monkeypatch):
     monkeypatch.setitem(st._BACKEND_CACHE, ("sam2", cfg.sam2), fake)
     real = st.segment_view
 
-    def spy(ws_, object_id, view, cfg_, backend):
+    def spy(ws_, object_id, view, cfg_, backend, *rest):
         fake.object, fake.view = object_id, view["name"]
-        return real(ws_, object_id, view, cfg_, backend)
+        return real(ws_, object_id, view, cfg_, backend, *rest)
 
     monkeypatch.setattr(st, "segment_view", spy)
     monkeypatch.setattr(st, "model_identity", lambda model: {"model": model})
@@ -481,9 +481,9 @@ def test_small_regions_join_the_neighbour_they_look_like():
     assert rep[3] == rep[2] != rep[1]
 
 
-def test_classical_groups_slender_pieces_that_are_large():
-    """A stool: four legs of one finish, each ~15 % of the object (above the 5 % cap that
-    keeps shelf boards apart), are one part because they are slender; the seat stays apart."""
+def test_classical_groups_pieces_that_are_large():
+    """A stool: four legs of one finish, each ~15 % of the object, are one part (no area
+    cap: the row test keeps a shelf's boards apart); the seat stays apart."""
     from physlabel.segment.classical import ClassicalConfig, segment_classical
 
     rng = np.random.default_rng(0)
@@ -502,8 +502,8 @@ def test_classical_groups_slender_pieces_that_are_large():
     parts, _ = clean_part_map(raw, fg, post, scores)
     legs = {np.bincount(parts[gt == g]).argmax() for g in (2, 3, 4, 5)}
     assert len(legs) == 1 and legs != {np.bincount(parts[gt == 1]).argmax()}
-    # with the slender allowance off they stay four parts
-    raw, scores = segment_classical(rgb, fg, None, ClassicalConfig(group_slender_max_area=0.05))
+    # with grouping off they stay four parts
+    raw, scores = segment_classical(rgb, fg, None, ClassicalConfig(group_colour=0))
     parts, _ = clean_part_map(raw, fg, post, scores)
     assert len({np.bincount(parts[gt == g]).argmax() for g in (2, 3, 4, 5)}) == 4
 

@@ -65,7 +65,9 @@ class ClassicalConfig:
     # then regions below fragment_area of the foreground join their cheapest neighbour when
     # that costs at most fragment_cost x the threshold: the pieces that highlights, shadows,
     # shading bands along the silhouette and texture cut off a part in photos (docs/segment.md:
-    # about 30 % fewer parts at the same best-match IoU); 0 disables
+    # about 30 % fewer parts at the same best-match IoU; 1.4 reaches 0.70 on photo seed 0 but
+    # its extra fragments chain alike pieces into one: a real motorcycle's wheels and engine
+    # as half of it); 0 disables
     fragment_area: float = 0.02
     fragment_cost: float = 1.7
     work_side: int = 256  # views are segmented at most this many pixels a side
@@ -85,11 +87,8 @@ class ClassicalConfig:
     group_texture: float = 3.0  # max difference of texture (std of weighted L)
     group_area_ratio: float = 2.5  # max ratio of the pieces' areas
     group_shape_ratio: float = 2.0  # max ratio of elongation and of width
-    group_max_area: float = 0.05  # pieces larger than this fraction of the foreground stay alone
-    # ... except slender ones (legs, posts, rods: elongation above this), which may be up to
-    # group_slender_max_area each (a stool's four legs are 11-19 % of it each)
-    group_slender_elongation: float = 8.0
-    group_slender_max_area: float = 0.3
+    # (no cap on the pieces' area: the row test below keeps a shelf's boards apart, which
+    # a 5 % cap did before, and a sofa's two arms or a stool's legs of 11-19 % each group)
     group_min_pixels: int = 0  # smaller pieces (fragments) are not grouped
     group_angle_deg: float = 30.0  # elongated pieces (elongation > 2) must be this parallel
     # repeated pieces of one part stand at one height (legs, arms, a pot's handles, a shelf's
@@ -369,8 +368,7 @@ class _Graph:
         mean = node[:, 1:4] / area[:, None]
         std = np.sqrt(np.maximum(node[:, 4] / area - mean[:, 0] ** 2, 0.0))
         total = float(area[roots].sum())
-        cap = np.where(elong[roots] > cfg.group_slender_elongation, cfg.group_slender_max_area, cfg.group_max_area)
-        r = roots[(area[roots] <= cap * total) & (area[roots] >= cfg.group_min_pixels)]
+        r = roots[area[roots] >= cfg.group_min_pixels]
         if len(r) < 2:
             return self.rep
         i, j = np.triu_indices(len(r), 1)

@@ -9,7 +9,10 @@
    the object (other objects on the floor stand apart; a piece in front of it is an
    occluder when it stands on the floor itself or lies far in front; one behind it that
    stands on the floor is another object unless it stands under the object's footprint
-   on the floor, as a table's rear legs do);
+   on the floor, as a table's rear legs do); when the object's views have poses that look
+   at one point (an orbit: geometry.look_at_point), the chosen set must come within 10 %
+   of that point's distance of the piece nearest to it in 3-D, so an occluder in front or
+   a post behind that fills the image centre better is not taken for the object;
 3. a light, near-uniform (possibly graded) backdrop: its colour is fitted per channel as a
    plane a + b x + c y to the image border (robustly, two passes), pixels far from it in
    Lab are object candidates, backdrop-like regions connected to the border are
@@ -177,9 +180,10 @@ def _jump_cut(depth: np.ndarray) -> np.ndarray:
     return cut
 
 
-def depth_foreground(depth: np.ndarray, K=None, seed: int = 0) -> np.ndarray | None:
+def depth_foreground(depth: np.ndarray, K=None, seed: int = 0, target: np.ndarray | None = None) -> np.ndarray | None:
     """Prior 2 (scene depth): the object standing on the fitted floor, cut from other
-    objects and walls by depth jumps. None when no floor is found."""
+    objects and walls by depth jumps. None when no floor is found. `target`: the point the
+    object's cameras look at, in this view's camera frame (geometry.look_at_point), if known."""
     valid = depth > 0
     P = backproject(depth.astype(np.float64), K)
     floor = _fit_floor(P, valid, np.random.default_rng(seed))
@@ -261,7 +265,21 @@ def depth_foreground(depth: np.ndarray, K=None, seed: int = 0) -> np.ndarray | N
     # the object is the grown set that fills the centre best, from one of the best seeds
     # (a thin floor lamp's shade weighs less than a post behind it, the whole lamp more)
     seeds = [int(c) for c in np.argsort(-weight)[:3] if weight[c] > 0]
-    chosen = max((grow(c) for c in seeds), key=lambda g: float(weight[list(g)].sum()))
+    grown = [grow(c) for c in seeds]
+    if target is not None:
+        # the cameras of a capture look at the object, so it comes nearest to that point in
+        # 3-D, which the image centre cannot tell from an occluder in front or a post
+        # behind: only grown sets within 10 % of the target's distance of the nearest piece
+        # count, that piece's own among them (pieces under 0.1 % of the view are depth noise)
+        near = np.full(k, np.inf)
+        np.minimum.at(near, cc.ravel(), np.linalg.norm(P - np.asarray(target, np.float32), axis=-1).ravel())
+        big = np.bincount(cc.ravel(), minlength=k) >= max(4, 0.001 * cc.size)
+        near[~big | (weight <= 0)] = np.inf
+        if np.isfinite(near).any():
+            grown.append(grow(int(np.argmin(near))))
+            reach = float(near.min()) + 0.1 * float(np.linalg.norm(target))
+            grown = [g for g in grown if near[list(g)].min() <= reach]
+    chosen = max(grown, key=lambda g: float(weight[list(g)].sum()))
     fg = np.isin(cc, list(chosen))
     # pixels on the cut lines join the object when their depth continues a neighbour's in it
     box = np.ones((3, 3), np.uint8)
@@ -310,8 +328,9 @@ def grabcut_foreground(rgb: np.ndarray, iterations: int = 5) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- choice
 def estimate_foreground(rgb: np.ndarray, depth: np.ndarray | None = None, K=None, *,
-                        threshold: float = 12.0, border: int = 4) -> np.ndarray:
-    """Boolean object mask of a view without alpha or mask file (priors in the module doc)."""
+                        threshold: float = 12.0, border: int = 4, target: np.ndarray | None = None) -> np.ndarray:
+    """Boolean object mask of a view without alpha or mask file (priors in the module doc);
+    `target`: the point the object's cameras look at, in this view's frame (prior 2)."""
     h, w = rgb.shape[:2]
     if depth is not None and depth.shape == (h, w):
         valid = depth > 0
@@ -319,7 +338,7 @@ def estimate_foreground(rgb: np.ndarray, depth: np.ndarray | None = None, K=None
         if valid.any() and valid[ring].mean() < 0.5:  # depth of the object alone: its mask
             return valid
         if valid.mean() > 0.8:
-            fg = depth_foreground(depth, K)
+            fg = depth_foreground(depth, K, target=target)
             if fg is not None and fg.mean() > 0.002:
                 return fg
     try:

@@ -158,3 +158,33 @@ def pair_cues(depth: np.ndarray, fg: np.ndarray, K=None, crease_deg: float = 30.
     cut[:, :-1] |= cut_h  # mark the left / top pixel of a cut pair: a 1-pixel barrier
     cut[:-1, :] |= cut_v
     return PairCues(jump=(jh, jv), concave=(cch, ccv), convex=(cvh, cvv), cut=cut & valid)
+
+
+def look_at_point(c2ws, max_angle_deg: float = 10.0) -> np.ndarray | None:
+    """The world point the cameras look at (least squares over their optical axes), or None
+    when fewer than two views have a pose, the axes are nearly parallel, the point lies
+    behind a camera, or a camera's axis passes more than `max_angle_deg` from it (the
+    cameras do not orbit one object). c2w: OpenCV axes, so the axis is the third column."""
+    poses = [np.asarray(c, np.float64).reshape(4, 4) for c in c2ws if c is not None]
+    if len(poses) < 2:
+        return None
+    origins = np.array([p[:3, 3] for p in poses])
+    axes = np.array([p[:3, 2] / np.linalg.norm(p[:3, 2]) for p in poses])
+    projectors = np.eye(3)[None] - axes[:, :, None] * axes[:, None, :]  # onto the plane across each axis
+    A, b = projectors.sum(0), np.einsum("nij,nj->i", projectors, origins)
+    eig = np.linalg.eigvalsh(A)
+    if eig[0] < 0.05 * len(poses):  # all axes (nearly) parallel: no single crossing
+        return None
+    point = np.linalg.solve(A, b)
+    to_point = point - origins
+    dist = np.linalg.norm(to_point, axis=1)
+    cos = np.einsum("ni,ni->n", to_point, axes) / np.maximum(dist, 1e-12)
+    if (cos < np.cos(np.radians(max_angle_deg))).any():
+        return None
+    return point
+
+
+def world_to_camera(point: np.ndarray, c2w) -> np.ndarray:
+    """A world point in a view's camera frame (OpenCV axes)."""
+    P = np.asarray(c2w, np.float64).reshape(4, 4)
+    return P[:3, :3].T @ (np.asarray(point, np.float64) - P[:3, 3])

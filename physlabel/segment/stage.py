@@ -12,6 +12,7 @@ from physlabel.identity import model_identity
 from physlabel.imageio import load_depth, load_mask, read_rgb, write_label_png
 from physlabel.segment.classical import ClassicalConfig, segment_classical
 from physlabel.segment.foreground import MASK_HINT, estimate_foreground
+from physlabel.segment.geometry import look_at_point, world_to_camera
 from physlabel.segment.postprocess import PostConfig, clean_part_map
 from physlabel.segment.sam2 import Sam2Config
 from physlabel.workspace import Workspace
@@ -52,14 +53,18 @@ def get_backend(cfg: SegmentConfig):
 
 
 def view_foreground(ws: Workspace, object_id: str, view: dict, rgb: np.ndarray,
-                    depth: np.ndarray | None = None) -> tuple[np.ndarray, str]:
+                    depth: np.ndarray | None = None, look_at: np.ndarray | None = None) -> tuple[np.ndarray, str]:
+    """The view's mask, else the estimated foreground; `look_at`: the world point the
+    object's cameras look at (geometry.look_at_point), which picks the object in scene depth."""
     size = (rgb.shape[1], rgb.shape[0])
     if view.get("mask"):
         return load_mask(ws.object_file(object_id, view["mask"]), size), "mask"
-    return estimate_foreground(rgb, depth, view.get("K")), "estimated"
+    target = world_to_camera(look_at, view["c2w"]) if look_at is not None and view.get("c2w") else None
+    return estimate_foreground(rgb, depth, view.get("K"), target=target), "estimated"
 
 
-def segment_view(ws: Workspace, object_id: str, view: dict, cfg: SegmentConfig, backend) -> tuple[dict, np.ndarray, np.ndarray]:
+def segment_view(ws: Workspace, object_id: str, view: dict, cfg: SegmentConfig, backend,
+                 look_at: np.ndarray | None = None) -> tuple[dict, np.ndarray, np.ndarray]:
     name = view["name"]
     try:
         rgb = read_rgb(ws.object_file(object_id, view["image"]))
@@ -72,7 +77,7 @@ def segment_view(ws: Workspace, object_id: str, view: dict, cfg: SegmentConfig, 
     depth = None
     if cfg.use_depth and view.get("depth"):
         depth = load_depth(ws.object_file(object_id, view["depth"]), (rgb.shape[1], rgb.shape[0]))
-    fg, fg_source = view_foreground(ws, object_id, view, rgb, depth)
+    fg, fg_source = view_foreground(ws, object_id, view, rgb, depth, look_at)
     if not fg.any():
         raise ItemError(f"empty foreground ({fg_source})" + (f"; {MASK_HINT}" if fg_source == "estimated" else ""))
     if depth is not None and cfg.effective_backend == "classical":
@@ -139,9 +144,10 @@ class SegmentStage:
         backend = get_backend(self.cfg)
         views: dict[str, dict] = {}
         previews = []
+        look_at = look_at_point([v.get("c2w") for v in record.get("views", [])])
         for view in record.get("views", []):
             try:
-                entry, rgb, parts = segment_view(ws, object_id, view, self.cfg, backend)
+                entry, rgb, parts = segment_view(ws, object_id, view, self.cfg, backend, look_at)
                 previews.append((view["name"], rgb, parts))
             except ItemError as exc:
                 entry = {"status": "failed", "reason": str(exc)}
