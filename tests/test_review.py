@@ -344,8 +344,11 @@ def test_color_column_renders_materials_and_is_part_of_the_fingerprint(tmp_path,
 
 def test_review_command_serves_on_loopback_until_interrupted(tmp_path):
     ws = labelled_ws(tmp_path, n=1)
+    # SIGINT back to its default in the child: a suite started as a background job (`&`,
+    # as a CI script may) inherits it ignored, and Python then leaves Ctrl-C ignored too
     proc = subprocess.Popen([sys.executable, "-m", "physlabel.cli.main", "review", str(ws.root), "--port", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         line = proc.stdout.readline()  # waits for the address line
         url = line.split(": ", 1)[1].split()[0]
