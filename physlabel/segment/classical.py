@@ -87,15 +87,16 @@ class ClassicalConfig:
     group_texture: float = 3.0  # max difference of texture (std of weighted L)
     group_area_ratio: float = 2.5  # max ratio of the pieces' areas
     group_shape_ratio: float = 2.0  # max ratio of elongation and of width
-    # (no cap on the pieces' area: the row test below keeps a shelf's boards apart, which
-    # a 5 % cap did before, and a sofa's two arms or a stool's legs of 11-19 % each group)
+    # (no cap on the pieces' area: the row test below keeps a shelf's boards apart, which a
+    # 5 % cap, 30 % for slender pieces, did before; a sofa's two arms or a table's large legs
+    # now group)
     group_min_pixels: int = 0  # smaller pieces (fragments) are not grouped
     group_angle_deg: float = 30.0  # elongated pieces (elongation > 2) must be this parallel
     # repeated pieces of one part stand at one height (legs, arms, a pot's handles, a shelf's
     # sides), while alike parts of one finish at other heights are parts of their own (a
     # chair's back posts above the seat and its legs below, the boards of a shelf): the
     # pieces' row extents (mean +- sqrt(3) std of their rows: upright views) must overlap by
-    # this share of the shorter one (0: touch at least; 0.15 and 0.3 gave 0.001-0.004 more
+    # this share of the shorter one (0: touch at least; 0.15 and 0.3 gave 0.000-0.004 more
     # best-match IoU but photo seed 7 1.50 parts per gt part); fragments (below fragment_area)
     # are exempt (with them in, every seed lost); < 0 disables
     group_row_overlap: float = 0.0
