@@ -24,9 +24,9 @@ from physlabel.imageio import part_ids_in
 
 SAMPLES_PER_PART = 1500
 DEPTH_TOLERANCE = 0.03  # relative: reprojected depth within 3 % of the other view's depth
-MIN_OVERLAP = 0.25  # geometric edges weaker than this (in the stronger direction) are no evidence
+MIN_OVERLAP = 0.4  # geometric edges weaker than this (in the stronger direction) are no evidence
 MAX_APPEARANCE_COST = 0.35
-JOIN_SHARE = 0.6  # a track that lies this much on another is a piece of its part (join_pieces)
+JOIN_SHARE = 0.7  # a track that lies this much on another is a piece of its part (join_pieces)
 # join_surfaces: tracks of one colour (chromaticity L1 and Lab a/b distance of the members'
 # medians), in 3-D contact (share of either track's samples within CONTACT_RADIUS of the
 # object's radius of the other's) and bridged (share of member x other view cases where at
@@ -36,7 +36,7 @@ MAX_AB = 3.0
 CONTACT_RADIUS = 0.03
 MIN_CONTACT = 0.3
 BRIDGE_HIT = 0.2
-MIN_BRIDGE = 0.1
+MIN_BRIDGE = 0.15
 TRACK_SAMPLES = 3000  # points per track for the contact test
 
 
