@@ -219,10 +219,14 @@ def model_folder_kind(folder: str | Path) -> str | None:
     return config["model_type"] + (f" ({names})" if names else "")
 
 
-def clean_stale_temps(folder: str | Path) -> int:
-    """Remove temporary files a killed run left behind; returns how many."""
+def clean_stale_temps(folder: str | Path, *, skip: tuple[str, ...] = ()) -> int:
+    """Remove temporary files a killed run left behind under `folder`, except in its
+    subfolders named in `skip`; returns how many."""
+    folder = Path(folder)
     removed = 0
-    for tmp in Path(folder).rglob(".*.tmp"):
+    trees = [folder / e.name for e in os.scandir(folder) if e.is_dir(follow_symlinks=False) and e.name not in skip] \
+        if folder.is_dir() else []
+    for tmp in [*folder.glob(".*.tmp"), *(t for tree in trees for t in tree.rglob(".*.tmp"))]:
         with contextlib.suppress(OSError):
             tmp.unlink()
             removed += 1

@@ -38,8 +38,10 @@ def _holder(fd: int) -> str:
 class WorkspaceLock:
     """`with WorkspaceLock(root, command):` - raises UserError naming the holder when taken.
 
-    Taking it first removes temporary files that killed runs left in the workspace: no
-    other writer can be in the middle of writing one."""
+    Taking it first removes temporary files that killed runs left in the workspace outside
+    objects/ (reports, failures, shards): no other writer can be in the middle of writing
+    one. An object's own folder is cleaned when a run redoes the object (runner.py), so
+    taking the lock costs the same for ten objects as for a million."""
 
     def __init__(self, root: str | Path, command: str | None = None, *, clean_temps: bool = True):
         self.root = Path(root).resolve()
@@ -69,7 +71,7 @@ class WorkspaceLock:
             os.pwrite(fd, json.dumps(info).encode(), 0)
             _held[self.root] = [fd, 1]
         if self.clean_temps:
-            self.removed_temps = clean_stale_temps(self.root)
+            self.removed_temps = clean_stale_temps(self.root, skip=("objects",))
         return self
 
     def __exit__(self, *exc) -> None:

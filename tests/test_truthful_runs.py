@@ -265,6 +265,18 @@ def test_the_lock_holder_removes_temporaries_of_killed_runs(tmp_path):
     assert not any(p.exists() for p in left)
 
 
+def test_temporaries_are_cleaned_in_the_objects_a_run_redoes_not_by_walking_every_object(tmp_path):
+    """Taking the lock must not read every object's folder (a million objects on a network
+    file system): an object's temporaries go when a run redoes it."""
+    ws = _ws(tmp_path, n=2)
+    run_stage(ws, QueryStage(backend="mock"), object_ids=["obj00"], progress=False)
+    finished, redone = (ws.object_dir(o) / ".query.json.k1.tmp" for o in ("obj00", "obj01"))
+    for path in (finished, redone):
+        path.write_text("partial")
+    run_stage(ws, QueryStage(backend="mock"), progress=False)  # skips obj00, does obj01
+    assert finished.exists() and not redone.exists()
+
+
 def test_force_keeps_the_finished_record_when_the_redo_fails(tmp_path, monkeypatch):
     ws = _ws(tmp_path, n=1)
     run_stage(ws, QueryStage(backend="mock"), progress=False)

@@ -8,7 +8,7 @@ from typing import Any
 
 from physlabel import __version__
 from physlabel.errors import ItemError, UserError
-from physlabel.fsutil import is_utf8, printable
+from physlabel.fsutil import clean_stale_temps, is_utf8, printable
 from physlabel.holdout import apply_to_records as apply_holdout, for_ingest as holdout_for_ingest
 from physlabel.ingest.abo import AboLayout
 from physlabel.ingest.abo500 import Abo500Layout
@@ -55,9 +55,11 @@ class _IngestWork:
                 return Outcome(SKIPPED)
         except ItemError:
             pass  # an invalid id: ingest_object fails it with the reason
-        outcome, _ = run_item(ws, "ingest", object_id,
-                              lambda: ingest_object(ws, self.reader.load_object(object_id), views=self.views),
-                              lambda record: {"version": __version__, **record})
+        def redo() -> dict[str, Any]:
+            clean_stale_temps(ws.object_dir(object_id))  # what a killed try left (the lock skips objects/)
+            return ingest_object(ws, self.reader.load_object(object_id), views=self.views)
+
+        outcome, _ = run_item(ws, "ingest", object_id, redo, lambda record: {"version": __version__, **record})
         return outcome
 
 

@@ -24,6 +24,7 @@ from typing import Any, Callable, Iterable, Protocol
 
 from physlabel import __version__
 from physlabel.errors import UserError, storage_error
+from physlabel.fsutil import clean_stale_temps
 from physlabel.identity import fingerprint
 from physlabel.stages.executors import make_executor
 from physlabel.stages.report import (DONE, FAILED, ITEM, PARTIAL, SKIPPED, TRANSIENT, WAITING, Outcome, StageReport,
@@ -109,7 +110,11 @@ class ObjectWork:
         if (current is not None and not self.force and current.get("upstream") == upstream_fp
                 and current.get("config_fingerprint") == self.config_fp and not current.get("incomplete")):
             return Outcome(SKIPPED)
-        outcome, _ = run_item(ws, stage.name, object_id, lambda: stage.process(ws, object_id), self._record(upstream_fp))
+        def redo() -> dict[str, Any]:
+            clean_stale_temps(ws.object_dir(object_id))  # what a killed try left (the lock skips objects/)
+            return stage.process(ws, object_id)
+
+        outcome, _ = run_item(ws, stage.name, object_id, redo, self._record(upstream_fp))
         return outcome
 
     def _record(self, upstream_fp: str) -> Callable[[dict[str, Any]], dict[str, Any]]:
