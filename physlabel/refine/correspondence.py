@@ -24,7 +24,9 @@ from physlabel.imageio import part_ids_in
 
 SAMPLES_PER_PART = 1500
 DEPTH_TOLERANCE = 0.03  # relative: reprojected depth within 3 % of the other view's depth
-MIN_OVERLAP = 0.4  # geometric edges weaker than this (in the stronger direction) are no evidence
+# MIN_OVERLAP, JOIN_SHARE and MIN_BRIDGE were raised from 0.25 / 0.6 / 0.1 on 2026-12-20: pair precision
+# rose on all nine synth corpora tried, the vote alone moved -0.018..+0.022 (docs/refine.md)
+MIN_OVERLAP = 0.4  # edges weaker than this (geometric mean of the two directions' shares) are no evidence
 MAX_APPEARANCE_COST = 0.35
 JOIN_SHARE = 0.7  # a track that lies this much on another is a piece of its part (join_pieces)
 # join_surfaces: tracks of one colour (chromaticity L1 and Lab a/b distance of the members'
