@@ -30,7 +30,7 @@ TABLE_START, TABLE_END = "<!-- benchmarks:start -->", "<!-- benchmarks:end -->"
 # name -> (script, full args, quick args)
 BENCHMARKS = {
     "synth": ("bench_synth.py", ["--objects", "24", "96"], ["--objects", "6", "24"]),
-    "segment": ("bench_segment.py", ["--size", "512", "--views", "16", "--quality", "--seeds", "0", "7", "3", "13", "21"],
+    "segment": ("bench_segment.py", ["--size", "512", "--views", "16", "--quality", "--seeds", "0", "7", "3", "13", "21", "29"],
                 ["--size", "512", "--views", "4"]),
     "refine": ("bench_refine.py", ["--seeds", "0", "7", "3", "--photo-objects", "12"],
                ["--seeds", "0", "--corpora", "clean"]),

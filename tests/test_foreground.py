@@ -174,3 +174,31 @@ def test_scene_depth_takes_the_object_the_cameras_look_at_not_a_larger_occluder(
     target = world_to_camera(centre, look_at(eye, centre))
     fg = depth_foreground(depth, K, target=target)
     assert _iou(fg, part == 1) > 0.8 and not (fg & (part == 2)).any()
+
+
+def test_scene_depth_keeps_a_face_seen_at_a_grazing_angle():
+    """A long box seen nearly end-on: its long side changes depth by more than 3 % a pixel,
+    evenly, which is a slanted face, not a depth jump (a sofa's side, cut out of the
+    foreground before: IoU 0.79)."""
+    from physlabel.segment.foreground import depth_foreground
+
+    depth, part, K = _cast_scene([(1, Solid(Box((0, 0, 0.3), (0.9, 0.15, 0.3))))], (3.2, 0.75, 1.0), (0, 0, 0.3), 20, 128)
+    assert _iou(depth_foreground(depth, K), part == 1) > 0.97
+
+
+def test_scene_depth_keeps_a_handle_behind_the_body_within_its_reach_from_the_target():
+    """A mug's handle on the far side, seen beside its body: farther than the body's depth
+    range allows a piece behind, and off the floor. Within the body's reach from the point
+    the cameras look at, it is the object's; without that point it stays out."""
+    from physlabel.segment.foreground import depth_foreground
+    from physlabel.segment.geometry import world_to_camera
+
+    centre = np.array([0.0, 0.0, 0.35])
+    shapes = [(1, Solid(Box((0, 0, 0.35), (0.2, 0.2, 0.35)))),  # the body
+              (2, Solid(Box((-0.26, 0.26, 0.4), (0.03, 0.05, 0.08))))]  # the handle, behind and to the side
+    eye = np.array([2.4, 0.0, 1.2])
+    depth, part, K = _cast_scene(shapes, eye, centre, 20, 128)
+    assert (part == 2).sum() > 40
+    assert not depth_foreground(depth, K)[part == 2].any()
+    fg = depth_foreground(depth, K, target=world_to_camera(centre, look_at(eye, centre)))
+    assert fg[part == 2].mean() > 0.9 and fg[part == 1].mean() > 0.98

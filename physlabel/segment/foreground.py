@@ -166,14 +166,25 @@ def _fit_floor(P: np.ndarray, valid: np.ndarray, rng: np.random.Generator) -> tu
     return n, d, float(np.median(np.abs(inl @ n + d)))
 
 
+SLOPE_TOLERANCE = 0.01  # relative: a step this close to its neighbour's continues a slanted surface
+
+
 def _jump_cut(depth: np.ndarray) -> np.ndarray:
     """The far pixel of every 4-neighbour pair across a depth jump (more than 3 %): pieces
     at different depths come apart, while a thin near structure (a lamp's stem, a chair
-    leg in front of the wall) keeps all of its pixels."""
+    leg in front of the wall) keeps all of its pixels. A step within SLOPE_TOLERANCE of
+    the step before or after it is no jump: a face seen at a grazing angle (a sofa's side,
+    a few pixels wide) changes depth by more than 3 % a pixel too, but evenly, where an
+    occluding edge steps once (photo corpus: that face was cut to nothing, out of the
+    foreground; the foreground IoU rose by 0.003-0.009 on five seeds)."""
     cut = np.zeros(depth.shape, bool)
     for axis in (0, 1):
         a = np.moveaxis(depth, axis, 0)
-        jump = np.abs(a[1:] - a[:-1]) > 0.03 * np.minimum(a[1:], a[:-1])
+        step = a[1:] - a[:-1]
+        tol = SLOPE_TOLERANCE * np.minimum(a[1:], a[:-1])
+        jump = np.abs(step) > 0.03 * np.minimum(a[1:], a[:-1])
+        jump[1:] &= np.abs(step[1:] - step[:-1]) > tol[1:]  # not the linear continuation of the step before
+        jump[:-1] &= np.abs(step[:-1] - step[1:]) > tol[:-1]  # ... nor of the step after
         c = np.moveaxis(cut, axis, 0)
         c[1:] |= jump & (a[1:] > a[:-1])
         c[:-1] |= jump & (a[:-1] >= a[1:])
@@ -247,7 +258,15 @@ def depth_foreground(depth: np.ndarray, K=None, seed: int = 0, target: np.ndarra
         inside = [cv2.pointPolygonTest(hull, (float(x), float(y)), True) >= -50.0 for x, y in q]
         return float(np.mean(inside)) >= 0.5 if inside else False
 
-    def grow(seed: int) -> set[int]:
+    # distance of every point to the point the cameras look at (None: not known)
+    to_target = np.linalg.norm(P - np.asarray(target, np.float32), axis=-1) if target is not None else None
+
+    def around(body: np.ndarray, c: int) -> bool:
+        """Piece c lies within the body's reach from the target: no farther from it than the
+        body's own farthest points (a mug's handle behind its body, seen beside it)."""
+        return float(np.percentile(to_target[(cc == c) & valid], 98)) <= float(np.percentile(to_target[body & valid], 99))
+
+    def grow(seed: int, around_target: bool = False) -> set[int]:
         chosen = {seed}
         for _ in range(6):
             body = np.isin(cc, list(chosen))
@@ -255,7 +274,7 @@ def depth_foreground(depth: np.ndarray, K=None, seed: int = 0, target: np.ndarra
             beside = set(np.unique(cc[(cv2.dilate(body.astype(np.uint8), box) > 0) & ~body]).tolist())
             add = {c for c in live if c in beside and c not in chosen
                    and (zlo[c][1] >= z0 or c not in grounded and zlo[c][1] >= z0 - 0.7 * (z1 - z0))
-                   and zlo[c][0] <= z1 + 0.3 * (z1 - z0)
+                   and (zlo[c][0] <= z1 + 0.3 * (z1 - z0) or around_target and c not in grounded and around(body, c))
                    and not (zlo[c][0] >= zmid and c in grounded and not under(body, c))}
             if not add:
                 break
@@ -272,11 +291,15 @@ def depth_foreground(depth: np.ndarray, K=None, seed: int = 0, target: np.ndarra
         # behind: only grown sets within 10 % of the target's distance of the nearest piece
         # count, that piece's own among them (pieces under 0.1 % of the view are depth noise)
         near = np.full(k, np.inf)
-        np.minimum.at(near, cc.ravel(), np.linalg.norm(P - np.asarray(target, np.float32), axis=-1).ravel())
+        np.minimum.at(near, cc.ravel(), to_target.ravel())
         big = np.bincount(cc.ravel(), minlength=k) >= max(4, 0.001 * cc.size)
         near[~big | (weight <= 0)] = np.inf
         if np.isfinite(near).any():
-            grown.append(grow(int(np.argmin(near))))
+            # grown from the piece nearest the target, a piece behind the body that does not
+            # stand on the floor joins when it lies within the body's reach from the target
+            # (photo corpus: two views of a mug kept their handle; a set grown from an
+            # occluder in front would reach everything, so only this set does)
+            grown.append(grow(int(np.argmin(near)), around_target=True))
             reach = float(near.min()) + 0.1 * float(np.linalg.norm(target))
             grown = [g for g in grown if near[list(g)].min() <= reach]
     chosen = max(grown, key=lambda g: float(weight[list(g)].sum()))
