@@ -544,6 +544,30 @@ def test_fragments_join_only_a_neighbour_that_costs_little():
     assert cfg.fragment_area > 0 and cfg.fragment_cost * cfg.threshold < 100  # the pass is on by default
 
 
+def test_neighbouring_fragments_of_unrelated_colours_join_each_other():
+    """The pieces a shiny surface breaks into (a spoon mirroring a cup and a saucer): each
+    too unlike its neighbours for the fragment pass, but neighbouring fragments join each
+    other at fragment_cluster_cost x the threshold; a fragment far from them in colour, and
+    the large part around, stay."""
+    from physlabel.segment.classical import ClassicalConfig, _Graph
+
+    labels = np.ones((24, 24), np.int32)
+    for piece, x in zip((2, 3, 4, 5), (2, 6, 10, 14)):  # four 16 px pieces in a row
+        labels[5:9, x:x + 4] = piece
+    lab = np.zeros((24, 24, 3), np.float32)
+    for piece, colour in {1: (10.0, -60.0, -60.0), 2: (10.0, 0.0, 0.0), 3: (10.0, 40.0, 0.0),
+                          4: (10.0, 40.0, 40.0), 5: (10.0, -40.0, 60.0)}.items():
+        lab[labels == piece] = colour  # 2-3 and 3-4 cost 40, 4-5 82, each to 1 more than 84
+    cfg = ClassicalConfig()
+    graph = _Graph(labels, lab, np.zeros((24, 24), np.float32), None, cfg)
+    graph.merge_all(threshold=-1.0)
+    rep = graph.absorb_small(min_pixels=20, max_cost=cfg.fragment_cost * cfg.threshold)
+    assert len({rep[p] for p in (1, 2, 3, 4, 5)}) == 5  # 40 is past the fragment pass's cap
+    rep = graph.join_fragment_clusters(max_pixels=20, max_cost=cfg.fragment_cluster_cost * cfg.threshold)
+    assert rep[2] == rep[3] == rep[4] and len({rep[1], rep[2], rep[5]}) == 3
+    assert cfg.fragment_cluster_cost * cfg.threshold > 40  # the pass is on by default and reaches them
+
+
 def test_classical_groups_alike_fragments_whatever_their_shapes():
     """The two visible arcs of a saucer on either side of a pot: one part of one look, in
     two small pieces of different shapes (a block and a thin strip: the shape tests of

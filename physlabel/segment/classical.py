@@ -24,7 +24,8 @@
    below a minimum area join their cheapest neighbour; so do regions below a larger area
    (fragment_area) whose cheapest neighbour costs at most fragment_cost x the threshold
    (the pieces highlights, shadows and shading bands cut off a part in photos, while a
-   small part of its own colour or behind a crease stays); then regions that do not touch
+   small part of its own colour or behind a crease stays); neighbouring fragments join
+   each other at a higher cost (the pieces a shiny surface breaks into); then regions that do not touch
    but look alike, have alike shapes and stand at one height (four legs) are grouped into
    one part, and so are alike fragments (both below fragment_area) whatever their shapes.
 The raw labels then go through the shared post-processing (postprocess.py).
@@ -70,6 +71,12 @@ class ClassicalConfig:
     # as half of it); 0 disables
     fragment_area: float = 0.02
     fragment_cost: float = 1.7
+    # then neighbouring fragments (both below fragment_area) join each other when that costs
+    # at most fragment_cluster_cost x the threshold: a shiny or busy surface (a metal spoon
+    # mirroring a cup and a saucer) breaks into many small pieces of unrelated colours, none
+    # cheap to join to a large neighbour (scikit-image's coffee cup: 25 -> 17 parts; the
+    # synth corpora moved by -0.0002..+0.0015; 5: photo seeds lost up to 0.0012); 0 disables
+    fragment_cluster_cost: float = 3.0
     work_side: int = 256  # views are segmented at most this many pixels a side
     # without depth (colour and texture only) the stronger colour terms of the earlier,
     # colour-only segmenter do better (synth corpus: 0.58 vs 0.53 mean best-match IoU);
@@ -325,6 +332,31 @@ class _Graph:
             self._final = self.regions()
         return self.rep
 
+    def join_fragment_clusters(self, max_pixels: float, max_cost: float) -> np.ndarray:
+        """Merge every pair of neighbouring regions both smaller than max_pixels whose merge
+        costs at most max_cost (connected groups of such pairs become one region)."""
+        node, u, v, cost = self._final
+        area = node[:, 0]
+        small = (area > 0) & (area < max_pixels)
+        pairs = small[u] & small[v] & (cost <= max_cost)
+        if not pairs.any():
+            return self.rep
+        parent = np.arange(self.n)
+
+        def find(x: int) -> int:
+            while parent[x] != x:
+                parent[x] = parent[parent[x]]
+                x = parent[x]
+            return x
+        for a, b in zip(u[pairs].tolist(), v[pairs].tolist()):
+            ra, rb = find(a), find(b)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+        lut = np.array([find(x) for x in range(self.n)])
+        self.rep = lut[self.rep]
+        self._final = self.regions()
+        return self.rep
+
     def _appearance_cost(self, node, u, v):
         """The region terms of the merge cost (colour, texture, orientation) without the
         boundary terms."""
@@ -467,6 +499,9 @@ def segment_classical(rgb: np.ndarray, fg: np.ndarray, depth: np.ndarray | None 
         root = graph.absorb_small(max(cfg.absorb_area * float(fg_s.sum()), 4.0))
     if cfg.fragment_area > 0:
         root = graph.absorb_small(cfg.fragment_area * float(fg_s.sum()), cfg.fragment_cost * cfg.threshold)
+        if cfg.fragment_cluster_cost > 0:
+            root = graph.join_fragment_clusters(cfg.fragment_area * float(fg_s.sum()),
+                                                cfg.fragment_cluster_cost * cfg.threshold)
     scores = graph.scores(root)
     root = graph.group_repeated(sp)
     labels = root[sp].astype(np.int32)
