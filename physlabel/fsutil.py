@@ -224,8 +224,9 @@ def clean_stale_temps(folder: str | Path, *, skip: tuple[str, ...] = ()) -> int:
     subfolders named in `skip`; returns how many."""
     folder = Path(folder)
     removed = 0
-    trees = [folder / e.name for e in os.scandir(folder) if e.is_dir(follow_symlinks=False) and e.name not in skip] \
-        if folder.is_dir() else []
+    trees = []
+    with contextlib.suppress(OSError):  # a missing or unreadable folder holds nothing to clean
+        trees = [folder / e.name for e in os.scandir(folder) if e.is_dir(follow_symlinks=False) and e.name not in skip]
     for tmp in [*folder.glob(".*.tmp"), *(t for tree in trees for t in tree.rglob(".*.tmp"))]:
         with contextlib.suppress(OSError):
             tmp.unlink()

@@ -186,6 +186,21 @@ def test_scene_depth_keeps_a_face_seen_at_a_grazing_angle():
     assert _iou(depth_foreground(depth, K), part == 1) > 0.97
 
 
+def test_an_occluding_edge_smoothed_by_upsampling_is_still_a_jump():
+    """Depth upsampled with linear interpolation (a sensor registered to a larger colour
+    image) turns an occluding edge into even steps: larger than a slanted face's, so still
+    cut (without the cap on the step the occluder joined the object: IoU 0)."""
+    import cv2
+
+    depth, part, K = _scene(64)
+    up = cv2.resize(depth, (192, 192), interpolation=cv2.INTER_LINEAR)
+    part = cv2.resize(part.astype(np.uint8), (192, 192), interpolation=cv2.INTER_NEAREST)
+    K = np.array(K, float) * [[3, 1, 3], [1, 3, 3], [1, 1, 1]]
+    K[:2, 2] += 1.0  # pixel centres: (c + 0.5) * 3 - 0.5
+    fg = estimate_foreground(np.full(up.shape + (3,), 128, np.uint8), up, K)
+    assert _iou(fg, part == 1) > 0.9 and not (fg & (part == 2)).any()
+
+
 def test_scene_depth_keeps_a_handle_behind_the_body_within_its_reach_from_the_target():
     """A mug's handle on the far side, seen beside its body: farther than the body's depth
     range allows a piece behind, and off the floor. Within the body's reach from the point

@@ -563,9 +563,30 @@ def test_neighbouring_fragments_of_unrelated_colours_join_each_other():
     graph.merge_all(threshold=-1.0)
     rep = graph.absorb_small(min_pixels=20, max_cost=cfg.fragment_cost * cfg.threshold)
     assert len({rep[p] for p in (1, 2, 3, 4, 5)}) == 5  # 40 is past the fragment pass's cap
-    rep = graph.join_fragment_clusters(max_pixels=20, max_cost=cfg.fragment_cluster_cost * cfg.threshold)
+    rep = graph.join_fragment_clusters(max_pixels=20, max_cost=cfg.fragment_cluster_cost * cfg.threshold,
+                                       max_cluster=60)
     assert rep[2] == rep[3] == rep[4] and len({rep[1], rep[2], rep[5]}) == 3
     assert cfg.fragment_cluster_cost * cfg.threshold > 40  # the pass is on by default and reaches them
+
+
+def test_fragment_clusters_stop_growing_at_their_area_cap():
+    """Twelve strips, each a little off its neighbour's colour and far off at the other end:
+    joined pair by pair they would chain into one region across the object; the joined
+    region stops at max_cluster pixels."""
+    from physlabel.segment.classical import ClassicalConfig, _Graph
+
+    labels = np.ones((40, 48), np.int32)
+    lab = np.zeros((40, 48, 3), np.float32)
+    lab[...] = (10.0, -60.0, -60.0)
+    for k in range(12):  # strips 2..13, 4 px wide, 16 rows: 64 px each
+        labels[4:20, 4 * k:4 * k + 4] = k + 2
+        lab[4:20, 4 * k:4 * k + 4] = (10.0, 15.0 * k, 0.0)
+    graph = _Graph(labels, lab, np.zeros((40, 48), np.float32), None, ClassicalConfig())
+    graph.merge_all(threshold=-1.0)
+    rep = graph.join_fragment_clusters(max_pixels=100, max_cost=20.0, max_cluster=200)
+    sizes = np.bincount(rep[labels].ravel())
+    strips = {rep[k + 2] for k in range(12)}
+    assert len(strips) >= 4 and max(sizes[r] for r in strips) <= 200 and rep[1] not in strips
 
 
 def test_classical_groups_alike_fragments_whatever_their_shapes():

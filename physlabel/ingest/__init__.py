@@ -54,7 +54,7 @@ class _IngestWork:
             if not self.force and ws.has_record("ingest", object_id):
                 return Outcome(SKIPPED)
         except ItemError:
-            pass  # an invalid id: ingest_object fails it with the reason
+            pass  # an invalid id: ws.object_dir in redo() fails it with the reason
         def redo() -> dict[str, Any]:
             clean_stale_temps(ws.object_dir(object_id))  # what a killed try left (the lock skips objects/)
             return ingest_object(ws, self.reader.load_object(object_id), views=self.views)

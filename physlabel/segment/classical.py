@@ -71,12 +71,16 @@ class ClassicalConfig:
     # as half of it); 0 disables
     fragment_area: float = 0.02
     fragment_cost: float = 1.7
-    # then neighbouring fragments (both below fragment_area) join each other when that costs
-    # at most fragment_cluster_cost x the threshold: a shiny or busy surface (a metal spoon
-    # mirroring a cup and a saucer) breaks into many small pieces of unrelated colours, none
-    # cheap to join to a large neighbour (scikit-image's coffee cup: 25 -> 17 parts; the
-    # synth corpora moved by -0.0002..+0.0015; 5: photo seeds lost up to 0.0012); 0 disables
+    # then neighbouring fragments (both below fragment_area) join each other, cheapest first,
+    # when that costs at most fragment_cluster_cost x the threshold and the joined region
+    # stays within fragment_cluster_area of the foreground (no chain across the object): a
+    # shiny or busy surface (a metal spoon mirroring a cup and a saucer) breaks into many
+    # small pieces of unrelated colours, none cheap to join to a large neighbour
+    # (scikit-image's coffee cup: 25 -> 18 parts; the synth corpora moved by -0.0006 to
+    # +0.0015; 5 x the threshold: the photo corpus without depth lost up to 0.0012);
+    # 0 disables
     fragment_cluster_cost: float = 3.0
+    fragment_cluster_area: float = 0.04
     work_side: int = 256  # views are segmented at most this many pixels a side
     # without depth (colour and texture only) the stronger colour terms of the earlier,
     # colour-only segmenter do better (synth corpus: 0.58 vs 0.53 mean best-match IoU);
@@ -332,14 +336,15 @@ class _Graph:
             self._final = self.regions()
         return self.rep
 
-    def join_fragment_clusters(self, max_pixels: float, max_cost: float) -> np.ndarray:
-        """Merge every pair of neighbouring regions both smaller than max_pixels whose merge
-        costs at most max_cost (connected groups of such pairs become one region)."""
+    def join_fragment_clusters(self, max_pixels: float, max_cost: float, max_cluster: float) -> np.ndarray:
+        """Merge neighbouring regions both smaller than max_pixels whose merge costs at most
+        max_cost, cheapest pair first, while the merged region stays within max_cluster
+        pixels (so alike fragments cannot chain across an object)."""
         node, u, v, cost = self._final
-        area = node[:, 0]
+        area = node[:, 0].copy()
         small = (area > 0) & (area < max_pixels)
-        pairs = small[u] & small[v] & (cost <= max_cost)
-        if not pairs.any():
+        pairs = np.flatnonzero(small[u] & small[v] & (cost <= max_cost))
+        if not len(pairs):
             return self.rep
         parent = np.arange(self.n)
 
@@ -348,10 +353,12 @@ class _Graph:
                 parent[x] = parent[parent[x]]
                 x = parent[x]
             return x
-        for a, b in zip(u[pairs].tolist(), v[pairs].tolist()):
-            ra, rb = find(a), find(b)
-            if ra != rb:
-                parent[max(ra, rb)] = min(ra, rb)
+        for e in pairs[np.argsort(cost[pairs], kind="stable")].tolist():
+            ra, rb = find(int(u[e])), find(int(v[e]))
+            if ra != rb and area[ra] + area[rb] <= max_cluster:
+                keep, gone = min(ra, rb), max(ra, rb)
+                parent[gone] = keep
+                area[keep] += area[gone]
         lut = np.array([find(x) for x in range(self.n)])
         self.rep = lut[self.rep]
         self._final = self.regions()
@@ -501,7 +508,8 @@ def segment_classical(rgb: np.ndarray, fg: np.ndarray, depth: np.ndarray | None 
         root = graph.absorb_small(cfg.fragment_area * float(fg_s.sum()), cfg.fragment_cost * cfg.threshold)
         if cfg.fragment_cluster_cost > 0:
             root = graph.join_fragment_clusters(cfg.fragment_area * float(fg_s.sum()),
-                                                cfg.fragment_cluster_cost * cfg.threshold)
+                                                cfg.fragment_cluster_cost * cfg.threshold,
+                                                cfg.fragment_cluster_area * float(fg_s.sum()))
     scores = graph.scores(root)
     root = graph.group_repeated(sp)
     labels = root[sp].astype(np.int32)

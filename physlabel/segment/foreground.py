@@ -166,25 +166,34 @@ def _fit_floor(P: np.ndarray, valid: np.ndarray, rng: np.random.Generator) -> tu
     return n, d, float(np.median(np.abs(inl @ n + d)))
 
 
-SLOPE_TOLERANCE = 0.01  # relative: a step this close to its neighbour's continues a slanted surface
+JUMP = 0.03  # a step of more than this share of the nearer depth between neighbours is a jump ...
+SLOPE_TOLERANCE = 0.01  # ... unless it continues the step before or after it within this share of the depth
+SLOPE_MAX = 0.10  # ... and is at most this share: larger even steps are an occluding edge smoothed over
 
 
 def _jump_cut(depth: np.ndarray) -> np.ndarray:
-    """The far pixel of every 4-neighbour pair across a depth jump (more than 3 %): pieces
-    at different depths come apart, while a thin near structure (a lamp's stem, a chair
-    leg in front of the wall) keeps all of its pixels. A step within SLOPE_TOLERANCE of
-    the step before or after it is no jump: a face seen at a grazing angle (a sofa's side,
-    a few pixels wide) changes depth by more than 3 % a pixel too, but evenly, where an
-    occluding edge steps once (photo corpus: that face was cut to nothing, out of the
-    foreground; the foreground IoU rose by 0.003-0.009 on five seeds)."""
+    """The far pixel of every 4-neighbour pair across a depth jump: pieces at different
+    depths come apart, while a thin near structure (a lamp's stem, a chair leg in front of
+    the wall) keeps all of its pixels. A step that continues the step before or after it
+    (three pixels with depth, steps within SLOPE_TOLERANCE of the middle pixel's depth) is
+    no jump when it is at most SLOPE_MAX: a face seen at a grazing angle (a sofa's side, a
+    few pixels wide) changes depth by more than JUMP a pixel, but evenly, where an occluding
+    edge steps once (photo corpus: that face was cut to nothing, out of the foreground; the
+    foreground IoU rose by 0.003-0.009 on five seeds). Depth upsampled with linear
+    interpolation turns an occluding edge into even steps too, larger ones."""
     cut = np.zeros(depth.shape, bool)
     for axis in (0, 1):
         a = np.moveaxis(depth, axis, 0)
-        step = a[1:] - a[:-1]
-        tol = SLOPE_TOLERANCE * np.minimum(a[1:], a[:-1])
-        jump = np.abs(step) > 0.03 * np.minimum(a[1:], a[:-1])
-        jump[1:] &= np.abs(step[1:] - step[:-1]) > tol[1:]  # not the linear continuation of the step before
-        jump[:-1] &= np.abs(step[:-1] - step[1:]) > tol[:-1]  # ... nor of the step after
+        step = a[1:] - a[:-1]  # step[i]: pixels i, i + 1
+        near = np.minimum(a[1:], a[:-1])
+        jump = np.abs(step) > JUMP * near
+        # steps i and i + 1 continue each other: pixels i .. i + 2 have depth, the steps
+        # differ by at most SLOPE_TOLERANCE of the middle one's, and neither is large
+        mid = a[1:-1]
+        even = ((np.abs(step[1:] - step[:-1]) <= SLOPE_TOLERANCE * mid) & (a[:-2] > 0) & (mid > 0) & (a[2:] > 0)
+                & (np.abs(step[1:]) <= SLOPE_MAX * mid) & (np.abs(step[:-1]) <= SLOPE_MAX * mid))
+        jump[1:] &= ~even  # the step continues the one before it
+        jump[:-1] &= ~even  # ... or the one after it
         c = np.moveaxis(cut, axis, 0)
         c[1:] |= jump & (a[1:] > a[:-1])
         c[:-1] |= jump & (a[:-1] >= a[1:])
@@ -261,10 +270,10 @@ def depth_foreground(depth: np.ndarray, K=None, seed: int = 0, target: np.ndarra
     # distance of every point to the point the cameras look at (None: not known)
     to_target = np.linalg.norm(P - np.asarray(target, np.float32), axis=-1) if target is not None else None
 
-    def around(body: np.ndarray, c: int) -> bool:
-        """Piece c lies within the body's reach from the target: no farther from it than the
-        body's own farthest points (a mug's handle behind its body, seen beside it)."""
-        return float(np.percentile(to_target[(cc == c) & valid], 98)) <= float(np.percentile(to_target[body & valid], 99))
+    def within_reach(c: int, reach: float) -> bool:
+        """Piece c lies no farther from the target than `reach`, the body's own farthest
+        points (a mug's handle behind its body, seen beside it)."""
+        return float(np.percentile(to_target[cc == c], 98)) <= reach
 
     def grow(seed: int, around_target: bool = False) -> set[int]:
         chosen = {seed}
@@ -272,9 +281,10 @@ def depth_foreground(depth: np.ndarray, K=None, seed: int = 0, target: np.ndarra
             body = np.isin(cc, list(chosen))
             z0, zmid, z1 = np.percentile(depth[body], (1, 50, 99))
             beside = set(np.unique(cc[(cv2.dilate(body.astype(np.uint8), box) > 0) & ~body]).tolist())
+            reach = float(np.percentile(to_target[body], 99)) if around_target else 0.0
             add = {c for c in live if c in beside and c not in chosen
                    and (zlo[c][1] >= z0 or c not in grounded and zlo[c][1] >= z0 - 0.7 * (z1 - z0))
-                   and (zlo[c][0] <= z1 + 0.3 * (z1 - z0) or around_target and c not in grounded and around(body, c))
+                   and (zlo[c][0] <= z1 + 0.3 * (z1 - z0) or around_target and c not in grounded and within_reach(c, reach))
                    and not (zlo[c][0] >= zmid and c in grounded and not under(body, c))}
             if not add:
                 break
