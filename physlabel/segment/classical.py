@@ -233,6 +233,23 @@ def _cheapest_edge(u: np.ndarray, v: np.ndarray, cost: np.ndarray, n: int) -> np
     return best
 
 
+def _find(parent: np.ndarray, x: int) -> int:
+    """Union-find root of x (path halving); parent[i] == i at a root."""
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]
+        x = parent[x]
+    return int(x)
+
+
+def _roots(parent: np.ndarray) -> np.ndarray:
+    """Every id's union-find root, by pointer jumping over the whole array at once."""
+    while True:
+        nxt = parent[parent]
+        if (nxt == parent).all():
+            return nxt
+        parent = nxt
+
+
 class _Graph:
     """Region adjacency graph of superpixels; merging is vectorised (see merge_all)."""
 
@@ -347,20 +364,13 @@ class _Graph:
         if not len(pairs):
             return self.rep
         parent = np.arange(self.n)
-
-        def find(x: int) -> int:
-            while parent[x] != x:
-                parent[x] = parent[parent[x]]
-                x = parent[x]
-            return x
         for e in pairs[np.argsort(cost[pairs], kind="stable")].tolist():
-            ra, rb = find(int(u[e])), find(int(v[e]))
+            ra, rb = _find(parent, int(u[e])), _find(parent, int(v[e]))
             if ra != rb and area[ra] + area[rb] <= max_cluster:
                 keep, gone = min(ra, rb), max(ra, rb)
                 parent[gone] = keep
                 area[keep] += area[gone]
-        lut = np.array([find(x) for x in range(self.n)])
-        self.rep = lut[self.rep]
+        self.rep = _roots(parent)[self.rep]
         self._final = self.regions()
         return self.rep
 
@@ -431,23 +441,14 @@ class _Graph:
         ok |= tiny & (np.linalg.norm(mean[a] - mean[b], axis=1) <= cfg.group_colour) \
             & (np.abs(std[a] - std[b]) <= cfg.group_texture)
         adj = set(zip(np.minimum(u, v).tolist(), np.maximum(u, v).tolist()))
-        parent = {int(x): int(x) for x in r}
-
-        def find(x):
-            while parent[x] != x:
-                parent[x] = parent[parent[x]]
-                x = parent[x]
-            return x
+        parent = np.arange(n)
         for x, y in zip(a[ok].tolist(), b[ok].tolist()):
             if (min(x, y), max(x, y)) in adj:
                 continue
-            rx, ry = find(x), find(y)
+            rx, ry = _find(parent, x), _find(parent, y)
             if rx != ry:
                 parent[max(rx, ry)] = min(rx, ry)
-        lut = np.arange(n)
-        for x in parent:
-            lut[x] = find(x)
-        self.rep = lut[self.rep]
+        self.rep = _roots(parent)[self.rep]
         return self.rep
 
     def scores(self, root: np.ndarray) -> dict[int, float]:
