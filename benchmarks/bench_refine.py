@@ -1,5 +1,5 @@
-"""What the cross-view vote buys without an oracle: correspondence pair precision / recall,
-and raw vs vote-only vs composite-corrected part-material accuracy, per corpus and seed.
+"""What the cross-view vote buys without an oracle: correspondence pair precision / recall
+(and precision by material: pairs whose parts share a ground-truth material), and raw vs vote-only vs composite-corrected part-material accuracy, per corpus and seed.
 
     .venv/bin/python benchmarks/bench_refine.py [--seeds 0] [--corpora clean photo] [--noise 0.3]
                                                 [--correlations 0 0.5] [--photo-objects 16] [--workers 2]
@@ -52,7 +52,8 @@ def corpus_figures(corpus: str, seed: int, noise: float, correlations: list[floa
             out[f"correlation {corr}"] = {
                 "raw": vote["raw"]["accuracy"], "vote": vote["vote"]["accuracy"],
                 "composite_oracle": oracle["refined"]["accuracy"],
-                "pair_precision": tracks["pair_precision"], "pair_recall": tracks["pair_recall"]}
+                "pair_precision": tracks["pair_precision"], "pair_recall": tracks["pair_recall"],
+                "material_pair_precision": tracks["material_pair_precision"]}
     return out
 
 
@@ -73,7 +74,8 @@ def main() -> None:
             result[key] = corpus_figures(corpus, seed, a.noise, a.correlations, a.photo_objects, a.workers)
             for mode, r in result[key].items():
                 print(f"{key}, mock noise {a.noise} {mode}: pair precision {r['pair_precision']:.3f}, "
-                      f"recall {r['pair_recall']:.3f}; material accuracy raw {r['raw']:.3f}, "
+                      f"recall {r['pair_recall']:.3f} (by material {r['material_pair_precision']:.3f}); "
+                      f"material accuracy raw {r['raw']:.3f}, "
                       f"vote only {r['vote']:.3f}, with the ground-truth-fed mock composite {r['composite_oracle']:.3f}",
                       flush=True)
     if a.json_out:

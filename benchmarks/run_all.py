@@ -74,6 +74,9 @@ def rows(name: str, f) -> list[tuple[str, str, str, str]]:
                         f"{first['pair_precision']:.3f} / {first['pair_recall']:.3f}",
                         ">= 0.90 / >= 0.70" if clean else "reported",
                         check(first["pair_precision"] >= 0.9 and first["pair_recall"] >= 0.7) if clean else ""))
+            if first.get("material_pair_precision") is not None:
+                out.append((f"the same pairs by material (members' ground-truth materials agree), {key}",
+                            f"{first['material_pair_precision']:.3f}", "reported", ""))
             for mode, r in modes.items():
                 independent = mode.endswith(" 0.0")
                 target = clean and independent

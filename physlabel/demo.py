@@ -140,7 +140,9 @@ def _html(ws, run: Path, scores: dict, metrics: dict, table: str, predictions: l
             ("refined part-material accuracy (refine; the mock composite reads ground truth)",
              (mat.get("refined") or {}).get("accuracy")),
             ("correspondence pair precision", corr.get("pair_precision")),
-            ("correspondence pair recall", corr.get("pair_recall"))]
+            ("correspondence pair recall", corr.get("pair_recall")),
+            ("correspondence pair precision by material (pairs whose parts share a material)",
+             corr.get("material_pair_precision"))]
     parts.append("".join(f"<tr><td>{k}</td><td>{_fmt(v)}</td></tr>" for k, v in rows) + "</table>")
     maps = (scores.get("maps") or {}).get("properties") or {}
     if maps:

@@ -178,14 +178,20 @@ def score_maps(ws: Workspace) -> dict[str, Any] | None:
 
 def score_correspondence(ws: Workspace) -> dict[str, Any] | None:
     """Tracks against ground-truth part ids: pairwise precision and recall over (view, part)
-    members, each member's true id being the ground-truth part covering most of it."""
+    members, each member's true id being the ground-truth part covering most of it. Also
+    the material-level precision: the share of a track's cross-view pairs whose members'
+    ground-truth materials (by the same majority) agree. A track that joins two parts of one
+    finish (a bookcase's back and its shelves) costs part-level precision, not the vote."""
     tp = fp = fn = 0
+    joined = joined_same_material = 0
     objects = 0
     for object_id in ws.object_ids():
         record, refine = ws.object_record(object_id), ws.read_record("refine", object_id)
         if not refine or not record.get("gt"):
             continue
+        gt_material = {int(k): v["material"] for k, v in (record["gt"].get("parts") or {}).items()}
         truth: dict[tuple[str, int], int] = {}
+        material: dict[tuple[str, int], str] = {}
         for view in record["views"]:
             if not view.get("gt_parts"):
                 continue
@@ -197,6 +203,8 @@ def score_correspondence(ws: Workspace) -> dict[str, Any] | None:
             ids = {int(g): str(int(g)) for g in np.unique(gt) if g > 0}
             for p, g in majority_gt_material(gt, pred, ids).items():
                 truth[(view["name"], p)] = int(g)
+            for p, m in majority_gt_material(gt, pred, gt_material).items():
+                material[(view["name"], p)] = m
         track = {(m[0], int(m[1])): t["track"] for t in refine.get("tracks", []) for m in t["members"]}
         members = [m for m in track if m in truth]
         objects += 1
@@ -208,10 +216,14 @@ def score_correspondence(ws: Workspace) -> dict[str, Any] | None:
                 tp += same_track and same_part
                 fp += same_track and not same_part
                 fn += same_part and not same_track
+                if same_track and a in material and b in material:
+                    joined += 1
+                    joined_same_material += material[a] == material[b]
     if not objects:
         return None
     return {"objects": objects, "pair_precision": tp / (tp + fp) if tp + fp else None,
             "pair_recall": tp / (tp + fn) if tp + fn else None,
+            "material_pair_precision": joined_same_material / joined if joined else None,
             "aggregation": "pairs of (view, part) across views, all objects pooled"}
 
 

@@ -48,6 +48,44 @@ def test_geometric_tracks_follow_the_physical_parts(synth_src, tmp_path):
     assert corr["pair_precision"] > 0.97 and corr["pair_recall"] > 0.85
 
 
+def _join_tracks(ws, object_id, keep, gone):
+    """Rewrite the object's refine record as if correspondence had joined track `gone` into `keep`."""
+    rec = ws.read_record("refine", object_id)
+    for t in rec["tracks"]:
+        if t["track"] == gone:
+            t["track"] = keep
+    ws.write_record("refine", object_id, rec)
+
+
+def test_material_pair_precision_forgives_joined_parts_of_one_finish_only(synth_src, tmp_path):
+    ws = _ws(synth_src, tmp_path / "ws")
+    run_stage(ws, QueryStage(backend="mock", backend_options={"noise": 0.0}), progress=False)
+    run_stage(ws, RefineStage(backend="mock", composite=False), progress=False)
+    before = score_correspondence(ws)
+    # per object: track id -> the ground-truth part its members are (segmentation = ground truth)
+    same = other = None
+    for o in ws.object_ids():
+        gt = {int(k): v["material"] for k, v in ws.object_record(o)["gt"]["parts"].items()}
+        tracks = {t["track"]: {int(m[1]) for m in t["members"]} for t in ws.read_record("refine", o)["tracks"]
+                  if len({m[0] for m in t["members"]}) >= 2}
+        pure = {tid: next(iter(ids)) for tid, ids in tracks.items() if len(ids) == 1}
+        for a in pure:
+            for b in pure:
+                if a < b and pure[a] != pure[b]:
+                    if gt[pure[a]] == gt[pure[b]] and same is None:
+                        same = (o, a, b)
+                    if gt[pure[a]] != gt[pure[b]] and other is None and (same is None or o != same[0]):
+                        other = (o, a, b)
+    assert same and other, "the corpus needs two parts of one material and two of different ones"
+    _join_tracks(ws, *same)
+    joined_alike = score_correspondence(ws)
+    assert joined_alike["pair_precision"] < before["pair_precision"]
+    assert joined_alike["material_pair_precision"] == before["material_pair_precision"]
+    _join_tracks(ws, *other)
+    joined_unlike = score_correspondence(ws)
+    assert joined_unlike["material_pair_precision"] < before["material_pair_precision"]
+
+
 def test_appearance_tracks_without_cameras(synth_src, tmp_path):
     ws = _ws(synth_src, tmp_path / "ws", cameras=False)
     run_stage(ws, QueryStage(backend="mock", backend_options={"noise": 0.0}), progress=False)
