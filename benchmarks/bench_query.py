@@ -24,13 +24,17 @@ each part is one call (the figures say so: calls = parts).
    the run of the client (its process and the panel workers, without their start) and of
    the server is reported, so the point where this machine's cores saturate shows.
 3. The HTTP client alone: the same server and in-flight levels, --http-requests distinct
-   ready-made images (random bytes of a panel's size, digest and base64 made beforehand,
-   as the panel workers hand them over) sent through the cached client without a cache:
+   ready-made images (random bytes of a panel's size with their digest made beforehand,
+   as the panel workers hand them over; base64 in the client) sent through the cached client without a cache:
    client and server CPU per request and the efficiency when nothing but requests is
    made. Set beside 2., it shows whether the requests or the panels limit a run.
 4. CPU per part with every core busy: 1. in as many processes at once as there are CPUs,
    each on its own copy. The ratio to 1. is how far this machine's cores scale, which
    bounds 2. once the panels fill every core (run right after 1.).
+5. The handover from a panel worker: --handover-views messages of three ready-made panels
+   (random bytes of a panel's size, as physlabel.vlm.base.EncodedImage) put by a child
+   process on the kind of queue ProcessPoolExecutor returns results on, and read here: CPU
+   per part of the sender and of the receiver, and the bytes a part takes across.
 """
 from __future__ import annotations
 
@@ -125,6 +129,42 @@ def _process_cpu_s(pid: int) -> float:
     """User + system CPU seconds of a running process (Linux /proc)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _handover_sender(queue, views: int, image_bytes: int) -> None:
+    """In a child process: put `views` results of three panels, then its CPU seconds."""
+    from physlabel.vlm.base import EncodedImage
+
+    view = [({"view": "000", "part": p}, EncodedImage.of(os.urandom(image_bytes)), "image/jpeg", {})
+            for p in range(1, 4)]
+    cpu0 = time.process_time()
+    for _ in range(views):
+        queue.put((view, None))
+    queue.put(None)
+    queue.put(time.process_time() - cpu0)
+
+
+def handover(views: int, image_bytes: int = 60_000) -> dict:
+    """CPU per part of handing panels from a panel worker to the requests' process."""
+    import pickle
+
+    from physlabel.vlm.base import EncodedImage
+
+    ctx = multiprocessing.get_context("spawn")
+    queue = ctx.SimpleQueue()
+    child = ctx.Process(target=_handover_sender, args=(queue, views, image_bytes))
+    child.start()
+    queue.get()  # the first view waits for the child's start (imports): not counted
+    cpu0 = time.process_time()
+    while queue.get() is not None:
+        pass
+    received = time.process_time() - cpu0
+    sent = queue.get()
+    child.join()
+    parts = 3 * (views - 1)
+    per_part = len(pickle.dumps(EncodedImage.of(bytes(image_bytes))))
+    return {"parts": parts, "sender_cpu_ms": 1000 * sent / (3 * views), "receiver_cpu_ms": 1000 * received / parts,
+            "bytes_per_part": per_part}
 
 
 def _warm_worker(_: int) -> None:
@@ -222,6 +262,8 @@ def main() -> None:
                     help="how the views are stored: jpeg (as ABO renders and photos) or png (synth's own)")
     ap.add_argument("--http-requests", type=int, default=2000,
                     help="requests per in-flight level of the HTTP-client-alone run (0: skip it)")
+    ap.add_argument("--handover-views", type=int, default=1000,
+                    help="views of three panels in the panel-worker handover measurement (0: skip it)")
     ap.add_argument("--json-out", default=None, help="also write the figures as JSON (benchmarks/run_all.py)")
     args = ap.parse_args()
 
@@ -259,9 +301,15 @@ def main() -> None:
         print(f"HTTP client alone, {r['in_flight']:>3} in flight: efficiency {r['efficiency']:.3f}, client "
               f"{r['client_cpu_ms']:.2f} ms and server {r['server_cpu_ms']:.2f} ms CPU per request "
               f"({r['requests']} requests, {r['failed']} failed)")
+    handed = handover(args.handover_views) if args.handover_views else None
+    if handed:
+        print(f"handover from a panel worker ({handed['bytes_per_part'] / 1000:.0f} kB a part): "
+              f"{handed['sender_cpu_ms']:.3f} ms in the worker + {handed['receiver_cpu_ms']:.3f} ms in the requests' "
+              f"process per part ({handed['parts']} parts)")
     if args.json_out:
         Path(args.json_out).write_text(json.dumps({"cpu": cpu, "all_cores": all_cores, "runs": runs, "cpus": os.cpu_count(),
-                                                   "view_format": args.view_format, "http_only": http_only}))
+                                                   "view_format": args.view_format, "http_only": http_only,
+                                                   "handover": handed}))
 
 
 def _real_path_stage():

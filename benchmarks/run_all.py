@@ -111,6 +111,11 @@ def rows(name: str, f) -> list[tuple[str, str, str, str]]:
         out.append(("saturation: most parts/s achieved (client + server cores busy)",
                     f"{best['achieved_parts_per_s']:.0f} ({best['client_cores']:.2f} + {best['server_cores']:.2f})",
                     "reported", f"{f['cpus']} cores"))
+        handed = f.get("handover")
+        if handed:  # what moving a panel from a worker to the requests' process costs
+            out.append((f"handover from a panel worker ({handed['bytes_per_part'] / 1000:.0f} kB a part): worker + "
+                        "requests' process CPU per part",
+                        f"{handed['sender_cpu_ms']:.3f} + {handed['receiver_cpu_ms']:.3f} ms", "reported", ""))
         for r in f.get("http_only", []):  # the requests alone: do they or the panels limit a run?
             out.append((f"HTTP client alone (ready-made images), {r['in_flight']} in flight: efficiency; "
                         "client / server CPU per request",

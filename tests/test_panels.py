@@ -169,3 +169,21 @@ def _state(pid: int) -> str:
         return next(line for line in Path(f"/proc/{pid}/status").read_text().splitlines() if line.startswith("State"))
     except (OSError, StopIteration):
         return "zombie"
+
+
+def test_a_panel_reaches_the_requests_process_as_its_bytes_and_digest_only():
+    """What a panel worker hands over crosses a pipe: the base64 form would add a third."""
+    import base64
+    import hashlib
+    import os
+    import pickle
+
+    from physlabel.vlm.base import EncodedImage, image_b64, image_sha256
+
+    image = EncodedImage.of(os.urandom(60_000))
+    sent = pickle.dumps(image)
+    assert len(sent) < len(image) + 256
+    back = pickle.loads(sent)
+    assert bytes(back) == bytes(image)
+    assert image_sha256(back) == hashlib.sha256(image).digest()
+    assert image_b64(back) == base64.b64encode(image)

@@ -231,7 +231,7 @@ def view_panels(job: PanelJob) -> tuple[list[tuple[dict[str, Any], bytes, str, d
         if job.save_panels:
             ext = "png" if job.panel_format == "png" else "jpg"
             atomic_write_bytes(ws.object_dir(object_id) / "query" / f"{view['name']}_p{pid}.{ext}", data)
-        # digest and base64 made here, in the panel worker: the requests' process only sends
+        # the digest made here, in the panel worker; base64 where the request is sent (vlm/base.py)
         out.append(({"view": view["name"], "part": pid}, EncodedImage.of(data), mime, hints_for(pid)))
     return out, None
 

@@ -18,17 +18,27 @@ BACKENDS = ("http", "local", "mock")
 
 
 class EncodedImage(bytes):
-    """Encoded image bytes with their SHA-256 digest (the cache key's) and base64 form
-    (an HTTP body's) computed once, where the image is made: in a panel worker process,
-    not in the one process that keeps every request in flight. Plain bytes work wherever
-    this does; the two are then computed on use."""
+    """Encoded image bytes with their SHA-256 digest (the cache key's), computed once where
+    the image is made (a panel worker process), and their base64 form (an HTTP body's),
+    computed once on first use. A panel worker hands over the bytes and the digest only:
+    the base64 form would add a third to what crosses the pipe, and moving those bytes cost
+    more than encoding them (benchmarks/bench_query.py; docs/scale.md). Plain bytes work
+    wherever this does; the two are then computed on use."""
 
     @classmethod
     def of(cls, data: bytes) -> "EncodedImage":
         image = cls(data)
         image.sha256 = hashlib.sha256(data).digest()
-        image.b64 = base64.b64encode(data)
         return image
+
+    def __reduce__(self):
+        return _encoded_image, (bytes(self), self.sha256)
+
+
+def _encoded_image(data: bytes, sha256: bytes) -> EncodedImage:
+    image = EncodedImage(data)
+    image.sha256 = sha256
+    return image
 
 
 def image_sha256(image: bytes) -> bytes:
@@ -36,7 +46,12 @@ def image_sha256(image: bytes) -> bytes:
 
 
 def image_b64(image: bytes) -> bytes:
-    return getattr(image, "b64", None) or base64.b64encode(image)
+    b64 = getattr(image, "b64", None)
+    if b64 is None:
+        b64 = base64.b64encode(image)
+        if isinstance(image, EncodedImage):  # a retry or a second turn sends it again
+            image.b64 = b64
+    return b64
 
 
 @dataclass
