@@ -41,6 +41,7 @@ class VLMClient:
         # The model identity the stage records (base.backend_identity): the same key in the
         # cache, so another model saved into the same folder never reuses these answers.
         self.identity = identity or {"backend": backend.name, "model": backend.model, "params": backend.params()}
+        self._identity_key = json.dumps(self.identity, sort_keys=True, default=str)  # once, not per call
         self.cache = cache
         self.prompt_version = prompt_version
         self.answer_retries = answer_retries
@@ -54,7 +55,7 @@ class VLMClient:
         if extras is not None:  # inputs beyond image and prompt that determine this backend's answer
             params = {"extras": extras(request)}
         return cache_key(images=request.images, prompt=request.prompt, prompt_version=self.prompt_version,
-                         backend=self.backend.name, model=json.dumps(self.identity, sort_keys=True, default=str),
+                         backend=self.backend.name, model=self._identity_key,
                          params=params, messages=request.messages)
 
     def ask(self, request: VLMRequest, is_valid: Callable[[str], bool] = lambda _: True) -> CallResult:
