@@ -148,6 +148,9 @@ def handover(views: int, image_bytes: int = 60_000) -> dict:
     """CPU per part of handing panels from a panel worker to the requests' process."""
     import pickle
 
+    if views < 2:
+        raise SystemExit("--handover-views must be 0 (skip) or at least 2 (the first view is not counted)")
+
     from physlabel.vlm.base import EncodedImage
 
     ctx = multiprocessing.get_context("spawn")

@@ -1,5 +1,6 @@
 """What the cross-view vote buys without an oracle: correspondence pair precision / recall
-(and precision by material: pairs whose parts share a ground-truth material), and raw vs vote-only vs composite-corrected part-material accuracy, per corpus and seed.
+(and by material: pairs whose parts share a ground-truth material), and raw vs vote-only
+vs composite-corrected part-material accuracy, per corpus and seed.
 
     .venv/bin/python benchmarks/bench_refine.py [--seeds 0] [--corpora clean photo] [--noise 0.3]
                                                 [--correlations 0 0.5] [--photo-objects 16] [--workers 2]
@@ -73,8 +74,9 @@ def main() -> None:
             key = f"{corpus} seed {seed}"
             result[key] = corpus_figures(corpus, seed, a.noise, a.correlations, a.photo_objects, a.workers)
             for mode, r in result[key].items():
-                print(f"{key}, mock noise {a.noise} {mode}: pair precision {r['pair_precision']:.3f}, "
-                      f"recall {r['pair_recall']:.3f} (by material {r['material_pair_precision']:.3f}); "
+                f3 = lambda x: "n/a" if x is None else f"{x:.3f}"  # no pairs to judge: no figure
+                print(f"{key}, mock noise {a.noise} {mode}: pair precision {f3(r['pair_precision'])}, "
+                      f"recall {f3(r['pair_recall'])} (by material {f3(r['material_pair_precision'])}); "
                       f"material accuracy raw {r['raw']:.3f}, "
                       f"vote only {r['vote']:.3f}, with the ground-truth-fed mock composite {r['composite_oracle']:.3f}",
                       flush=True)

@@ -179,9 +179,11 @@ def score_maps(ws: Workspace) -> dict[str, Any] | None:
 def score_correspondence(ws: Workspace) -> dict[str, Any] | None:
     """Tracks against ground-truth part ids: pairwise precision and recall over (view, part)
     members, each member's true id being the ground-truth part covering most of it. Also
-    the material-level precision: the share of a track's cross-view pairs whose members'
-    ground-truth materials (by the same majority) agree. A track that joins two parts of one
-    finish (a bookcase's back and its shelves) costs part-level precision, not the vote."""
+    the material-level precision: the share of cross-view pairs in one track whose members'
+    materials agree, a member's material being the ground-truth material covering most of
+    its pixels (as in score_materials); pairs pooled over all objects. A track that joins two
+    parts of one finish (a bookcase's back and its shelves) costs part-level precision, not
+    this and not the vote."""
     tp = fp = fn = 0
     joined = joined_same_material = 0
     objects = 0

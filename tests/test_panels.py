@@ -172,7 +172,7 @@ def _state(pid: int) -> str:
 
 
 def test_a_panel_reaches_the_requests_process_as_its_bytes_and_digest_only():
-    """What a panel worker hands over crosses a pipe: the base64 form would add a third."""
+    """What a panel worker hands over crosses a pipe: the base64 form would more than double it."""
     import base64
     import hashlib
     import os
@@ -181,9 +181,11 @@ def test_a_panel_reaches_the_requests_process_as_its_bytes_and_digest_only():
     from physlabel.vlm.base import EncodedImage, image_b64, image_sha256
 
     image = EncodedImage.of(os.urandom(60_000))
+    assert image_b64(image) == base64.b64encode(image)  # made, and kept, before it is sent again
     sent = pickle.dumps(image)
     assert len(sent) < len(image) + 256
     back = pickle.loads(sent)
-    assert bytes(back) == bytes(image)
-    assert image_sha256(back) == hashlib.sha256(image).digest()
+    assert isinstance(back, EncodedImage) and bytes(back) == bytes(image)
+    assert back.sha256 == image.sha256 == hashlib.sha256(image).digest()  # the digest made the trip
     assert image_b64(back) == base64.b64encode(image)
+    assert image_sha256(pickle.loads(pickle.dumps(EncodedImage(b"plain")))) == hashlib.sha256(b"plain").digest()

@@ -62,25 +62,24 @@ def test_material_pair_precision_forgives_joined_parts_of_one_finish_only(synth_
     run_stage(ws, QueryStage(backend="mock", backend_options={"noise": 0.0}), progress=False)
     run_stage(ws, RefineStage(backend="mock", composite=False), progress=False)
     before = score_correspondence(ws)
-    # per object: track id -> the ground-truth part its members are (segmentation = ground truth)
-    same = other = None
+    # pairs of single-part tracks (segmentation = ground truth): (object, track, track, one material?)
+    pairs = []
     for o in ws.object_ids():
         gt = {int(k): v["material"] for k, v in ws.object_record(o)["gt"]["parts"].items()}
         tracks = {t["track"]: {int(m[1]) for m in t["members"]} for t in ws.read_record("refine", o)["tracks"]
                   if len({m[0] for m in t["members"]}) >= 2}
         pure = {tid: next(iter(ids)) for tid, ids in tracks.items() if len(ids) == 1}
-        for a in pure:
-            for b in pure:
-                if a < b and pure[a] != pure[b]:
-                    if gt[pure[a]] == gt[pure[b]] and same is None:
-                        same = (o, a, b)
-                    if gt[pure[a]] != gt[pure[b]] and other is None and (same is None or o != same[0]):
-                        other = (o, a, b)
+        pairs += [(o, a, b, gt[pure[a]] == gt[pure[b]]) for a in pure for b in pure if a < b and pure[a] != pure[b]]
+    same = next((p[:3] for p in pairs if p[3]), None)
+    # the other join touches neither of the first pair's tracks
+    other = next((p[:3] for p in pairs if not p[3] and (p[0] != same[0] or not {p[1], p[2]} & {same[1], same[2]})),
+                 None) if same else None
     assert same and other, "the corpus needs two parts of one material and two of different ones"
+    assert before["material_pair_precision"] == 1.0  # ground truth as the segmentation: pure tracks
     _join_tracks(ws, *same)
     joined_alike = score_correspondence(ws)
     assert joined_alike["pair_precision"] < before["pair_precision"]
-    assert joined_alike["material_pair_precision"] == before["material_pair_precision"]
+    assert joined_alike["material_pair_precision"] == 1.0
     _join_tracks(ws, *other)
     joined_unlike = score_correspondence(ws)
     assert joined_unlike["material_pair_precision"] < before["material_pair_precision"]

@@ -21,9 +21,9 @@ class EncodedImage(bytes):
     """Encoded image bytes with their SHA-256 digest (the cache key's), computed once where
     the image is made (a panel worker process), and their base64 form (an HTTP body's),
     computed once on first use. A panel worker hands over the bytes and the digest only:
-    the base64 form would add a third to what crosses the pipe, and moving those bytes cost
-    more than encoding them (benchmarks/bench_query.py; docs/scale.md). Plain bytes work
-    wherever this does; the two are then computed on use."""
+    the base64 form would more than double what crosses the pipe, and moving those bytes
+    cost more than encoding them (benchmarks/bench_query.py; docs/scale.md). Plain bytes
+    work wherever this does; the two are then computed on use."""
 
     @classmethod
     def of(cls, data: bytes) -> "EncodedImage":
@@ -32,12 +32,13 @@ class EncodedImage(bytes):
         return image
 
     def __reduce__(self):
-        return _encoded_image, (bytes(self), self.sha256)
+        return _encoded_image, (bytes(self), getattr(self, "sha256", None))
 
 
-def _encoded_image(data: bytes, sha256: bytes) -> EncodedImage:
+def _encoded_image(data: bytes, sha256: bytes | None) -> EncodedImage:
     image = EncodedImage(data)
-    image.sha256 = sha256
+    if sha256 is not None:
+        image.sha256 = sha256
     return image
 
 
