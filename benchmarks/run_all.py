@@ -32,7 +32,8 @@ BENCHMARKS = {
     "synth": ("bench_synth.py", ["--objects", "24", "96"], ["--objects", "6", "24"]),
     "segment": ("bench_segment.py", ["--size", "512", "--views", "16", "--quality", "--seeds", "0", "7", "3", "13", "21", "29"],
                 ["--size", "512", "--views", "4"]),
-    "refine": ("bench_refine.py", ["--seeds", "0", "7", "3", "--photo-objects", "12"],
+    # refine: the correspondence was tuned on seeds 0, 7 and 3; 29 and 45 were drawn after
+    "refine": ("bench_refine.py", ["--seeds", "0", "7", "3", "29", "45", "--photo-objects", "12"],
                ["--seeds", "0", "--corpora", "clean"]),
     "query": ("bench_query.py", ["--objects", "96"], ["--objects", "24", "--in-flight", "16", "64"]),
     "rasterize": ("bench_rasterize.py", ["--views", "400", "1600"], ["--views", "100", "400"]),
