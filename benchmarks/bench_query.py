@@ -25,8 +25,8 @@ each part is one call (the figures say so: calls = parts).
    the server is reported, so the point where this machine's cores saturate shows.
 3. The HTTP client alone: the same server and in-flight levels, --http-requests distinct
    ready-made images (random bytes of a panel's size with their digest made beforehand,
-   as the panel workers hand them over; base64 in the client) sent through the cached client without a cache:
-   client and server CPU per request and the efficiency when nothing but requests is
+   as the panel workers hand them over; base64 in the client) sent through the cached
+   client without a cache: client and server CPU per request and the efficiency when nothing but requests is
    made. Set beside 2., it shows whether the requests or the panels limit a run.
 4. CPU per part with every core busy: 1. in as many processes at once as there are CPUs,
    each on its own copy. The ratio to 1. is how far this machine's cores scale, which

@@ -58,6 +58,10 @@ def corpus_figures(corpus: str, seed: int, noise: float, correlations: list[floa
     return out
 
 
+def f3(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.3f}"  # no pairs to judge: no figure
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
@@ -74,7 +78,6 @@ def main() -> None:
             key = f"{corpus} seed {seed}"
             result[key] = corpus_figures(corpus, seed, a.noise, a.correlations, a.photo_objects, a.workers)
             for mode, r in result[key].items():
-                f3 = lambda x: "n/a" if x is None else f"{x:.3f}"  # no pairs to judge: no figure
                 print(f"{key}, mock noise {a.noise} {mode}: pair precision {f3(r['pair_precision'])}, "
                       f"recall {f3(r['pair_recall'])} (by material {f3(r['material_pair_precision'])}); "
                       f"material accuracy raw {r['raw']:.3f}, "

@@ -8,7 +8,7 @@ from typing import Any
 
 from physlabel import __version__
 from physlabel.errors import ItemError, UserError
-from physlabel.fsutil import clean_stale_temps, is_utf8, printable
+from physlabel.fsutil import is_utf8, printable
 from physlabel.holdout import apply_to_records as apply_holdout, for_ingest as holdout_for_ingest
 from physlabel.ingest.abo import AboLayout
 from physlabel.ingest.abo500 import Abo500Layout
@@ -17,7 +17,7 @@ from physlabel.ingest.folder import FolderLayout
 from physlabel.material_table import load_table
 from physlabel.stages.executors import LocalExecutor
 from physlabel.stages.report import SKIPPED, Outcome, StageReport
-from physlabel.stages.runner import run_item
+from physlabel.stages.runner import after_cleaning, run_item
 from physlabel.workspace import Workspace
 
 log = logging.getLogger(__name__)
@@ -54,12 +54,10 @@ class _IngestWork:
             if not self.force and ws.has_record("ingest", object_id):
                 return Outcome(SKIPPED)
         except ItemError:
-            pass  # an invalid id: ws.object_dir in redo() fails it with the reason
-        def redo() -> dict[str, Any]:
-            clean_stale_temps(ws.object_dir(object_id))  # what a killed try left (the lock skips objects/)
-            return ingest_object(ws, self.reader.load_object(object_id), views=self.views)
-
-        outcome, _ = run_item(ws, "ingest", object_id, redo, lambda record: {"version": __version__, **record})
+            pass  # an invalid id: ws.object_dir in after_cleaning fails it with the reason
+        produce = after_cleaning(ws, object_id, lambda: ingest_object(ws, self.reader.load_object(object_id),
+                                                                         views=self.views))
+        outcome, _ = run_item(ws, "ingest", object_id, produce, lambda record: {"version": __version__, **record})
         return outcome
 
 

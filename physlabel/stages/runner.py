@@ -46,6 +46,15 @@ class Stage(Protocol):
     def process(self, ws: Workspace, object_id: str) -> dict[str, Any]: ...
 
 
+def after_cleaning(ws: Workspace, object_id: str, produce: Callable[[], Any]) -> Callable[[], Any]:
+    """`produce`, run once the temporary files a killed try left in the object's folder
+    are gone (the workspace lock skips objects/, so a run cleans only what it redoes)."""
+    def redo() -> Any:
+        clean_stale_temps(ws.object_dir(object_id))
+        return produce()
+    return redo
+
+
 def run_item(ws: Workspace, stage: str, object_id: str, produce: Callable[[], Any],
              record: Callable[[Any], dict[str, Any]] | None = None) -> tuple[Outcome, Any]:
     """Run `produce()` for one item. A failure is recorded (with its kind) and returned; a
@@ -110,11 +119,8 @@ class ObjectWork:
         if (current is not None and not self.force and current.get("upstream") == upstream_fp
                 and current.get("config_fingerprint") == self.config_fp and not current.get("incomplete")):
             return Outcome(SKIPPED)
-        def redo() -> dict[str, Any]:
-            clean_stale_temps(ws.object_dir(object_id))  # what a killed try left (the lock skips objects/)
-            return stage.process(ws, object_id)
-
-        outcome, _ = run_item(ws, stage.name, object_id, redo, self._record(upstream_fp))
+        produce = after_cleaning(ws, object_id, lambda: stage.process(ws, object_id))
+        outcome, _ = run_item(ws, stage.name, object_id, produce, self._record(upstream_fp))
         return outcome
 
     def _record(self, upstream_fp: str) -> Callable[[dict[str, Any]], dict[str, Any]]:
