@@ -100,14 +100,18 @@ def cpu_per_part(template: Path, dest: Path, warm_passes: int = 3) -> dict:
         ws = fresh_workspace(template, dest)
         stage = _real_path_stage()(backend="mock", panel_workers=0)
         stage._client = VLMClient(FixedAnswer(), None, prompt_version=stage.prompt_version)
-        cpu0, t0 = time.process_time(), time.perf_counter()
+        use0, cpu0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.process_time(), time.perf_counter()
         run_stage(ws, stage, progress=False)
-        passes.append((time.process_time() - cpu0, time.perf_counter() - t0))
+        use1 = resource.getrusage(resource.RUSAGE_SELF)
+        passes.append((time.process_time() - cpu0, time.perf_counter() - t0, use1.ru_stime - use0.ru_stime,
+                       use1.ru_minflt - use0.ru_minflt))
     n = parts_in(ws)
     warm = sorted(passes[1:])
-    cpu, wall = warm[len(warm) // 2]
+    cpu, wall, kernel, faults = warm[len(warm) // 2]
     return {"parts": n, "cpu_ms_per_part": 1000 * cpu / n, "wall_ms_per_part": 1000 * wall / n,
-            "warm_cpu_ms_per_part": [1000 * c / n for c, _ in passes[1:]],
+            # of which the kernel's (file and page work): physlabel/heap.py
+            "kernel_ms_per_part": 1000 * kernel / n, "page_faults_per_part": faults / n,
+            "warm_cpu_ms_per_part": [1000 * p[0] / n for p in passes[1:]],
             "first_pass_cpu_ms_per_part": 1000 * passes[0][0] / n}
 
 
@@ -282,7 +286,8 @@ def main() -> None:
               f"{cpu['parts']} parts: views, panels, encoding, validation, cache, records at "
               f"{args.size}x{args.size}, {args.view_format} views (target <= 2 ms): the median of "
               f"{len(cpu['warm_cpu_ms_per_part'])} passes ({', '.join(f'{v:.2f}' for v in cpu['warm_cpu_ms_per_part'])}"
-              f" ms) after a first one, the start included ({cpu['first_pass_cpu_ms_per_part']:.2f} ms)")
+              f" ms) after a first one, the start included ({cpu['first_pass_cpu_ms_per_part']:.2f} ms); "
+              f"in the kernel {cpu['kernel_ms_per_part']:.2f} ms, {cpu['page_faults_per_part']:.1f} page faults a part")
         all_cores = cpu_per_part_all_cores(tmp / "template", tmp, usable_cpus())
         all_cores["ratio_to_one_process"] = all_cores["mean_cpu_ms_per_part"] / cpu["cpu_ms_per_part"]
         print(f"our CPU per part with all {all_cores['processes']} cores busy (as many processes at once): "

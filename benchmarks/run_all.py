@@ -93,6 +93,9 @@ def rows(name: str, f) -> list[tuple[str, str, str, str]]:
         spread = f" ({min(warm):.2f}-{max(warm):.2f})" if len(warm) > 1 else ""
         out = [(f"our CPU per part ({f['view_format']} views, 1 process; median of {len(warm) or 1} passes after a first)",
                 f"{f['cpu']['cpu_ms_per_part']:.2f} ms{spread}", "<= 2 ms", check(f["cpu"]["cpu_ms_per_part"] <= 2))]
+        if "kernel_ms_per_part" in f["cpu"]:
+            out.append(("of which in the kernel (files, page faults); page faults a part",
+                        f"{f['cpu']['kernel_ms_per_part']:.2f} ms; {f['cpu']['page_faults_per_part']:.1f}", "reported", ""))
         if "all_cores" in f:  # how far the cores scale: what bounds the runs with many in flight
             cores = f["all_cores"]
             out.append((f"our CPU per part with all {cores['processes']} cores busy (1 process each)",

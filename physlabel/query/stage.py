@@ -20,6 +20,7 @@ import numpy as np
 
 from physlabel.errors import ItemError, TransientError, UserError
 from physlabel.fsutil import atomic_write_bytes
+from physlabel.heap import keep_freed_buffers
 from physlabel.imageio import read_bgr, read_label_png
 from physlabel.labels import gt_truth_of_parts, segment_foreground
 from physlabel.query.panels import PanelComposer
@@ -216,6 +217,7 @@ class PanelJob:
 def view_panels(job: PanelJob) -> tuple[list[tuple[dict[str, Any], bytes, str, dict[str, Any]]], dict | None]:
     """(item, encoded image, MIME type, mock hints) per part of one view, and the view's
     failure (a missing or unreadable file) or None."""
+    keep_freed_buffers()  # once per process (physlabel/heap.py)
     ws, object_id, view, seg = Workspace(Path(job.root)), job.object_id, job.view, job.segment
     try:
         bgr = read_bgr(ws.object_file(object_id, view["image"]))
