@@ -57,6 +57,8 @@ def query(ws, min_confidence, panel_size, panel_format, save_panels, prompt_vers
     report = run_stage(workspace, stage, force=force, workers=workers, progress=not quiet,
                        **executor_kwargs(executor, ray_address, cpus_per_worker, gpus_per_worker))
     summary = workspace.read_report("query") or {}
-    click.echo(f"calls made {summary.get('calls_made', 0)}, cached {summary.get('calls_cached', 0)}; "
-               f"answers {summary.get('answers', {})}")
+    unread = summary.get("failed_views", 0)
+    click.echo(f"workspace totals (every object's query record, this run's and earlier ones): calls made "
+               f"{summary.get('calls_made', 0)}, cached {summary.get('calls_cached', 0)}; answers "
+               f"{summary.get('answers', {})}" + (f"; {unread} views could not be read (physlabel status)" if unread else ""))
     finish(report)

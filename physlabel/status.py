@@ -17,6 +17,7 @@ from __future__ import annotations
 import collections
 from typing import Any
 
+from physlabel.errors import ItemError
 from physlabel.lock import lock_holder
 from physlabel.review.corrections import human_summary
 from physlabel.stages.rasterize import RasterizeConfig, current_shard_objects
@@ -45,7 +46,11 @@ def config_changes(old: dict[str, Any] | None, new: dict[str, Any] | None, limit
 
 def _object_stage_state(ws: Workspace, stage: str, object_id: str, last: dict[str, Any] | None,
                         failure: dict[str, Any] | None, states: dict[str, dict[str, tuple[str, str]]]) -> tuple[str, str]:
-    record = ws.read_record(stage, object_id)
+    try:
+        record = ws.read_record(stage, object_id)
+        outdated = _outdated(ws, stage, object_id, record, last) if record is not None else None
+    except ItemError as exc:  # a record that cannot be read
+        return FAILED, str(exc)
     if record is None:
         if failure:
             return FAILED, failure["reason"]
@@ -54,15 +59,31 @@ def _object_stage_state(ws: Workspace, stage: str, object_id: str, last: dict[st
         if up_state != DONE:
             return BLOCKED, f"by {upstream} ({up_state})"
         return PENDING, ""
-    if (changed := ws.stale_link(stage, object_id)) is not None:
-        return STALE, f"{changed} changed since"
-    if last and record.get("config_fingerprint") != last.get("config_fingerprint"):
-        return STALE, f"settings changed: {config_changes(record.get('config'), last.get('config'))}"
+    if failure:  # the last try failed: that comes first, whatever the kept result is
+        return FAILED, f"{failure['reason']} (the earlier result is kept" + (f"; it is stale: {outdated})" if outdated else ")")
+    if outdated:
+        return STALE, outdated
     if record.get("incomplete"):
         return INCOMPLETE, record["incomplete"]
-    if failure:
-        return FAILED, f"{failure['reason']} (the earlier result is kept)"
     return DONE, ""
+
+
+def _ingest_state(ws: Workspace, object_id: str) -> tuple[str, str]:
+    try:
+        ws.object_record(object_id)
+    except ItemError as exc:
+        return FAILED, str(exc)
+    return DONE, ""
+
+
+def _outdated(ws: Workspace, stage: str, object_id: str, record: dict[str, Any], last: dict[str, Any] | None) -> str | None:
+    """Why a record is stale (an upstream record changed, or the stage last ran with other
+    settings), or None."""
+    if (changed := ws.stale_link(stage, object_id)) is not None:
+        return f"{changed} changed since"
+    if last and record.get("config_fingerprint") != last.get("config_fingerprint"):
+        return f"settings changed: {config_changes(record.get('config'), last.get('config'))}"
+    return None
 
 
 def workspace_status(ws: Workspace) -> dict[str, Any]:
@@ -72,7 +93,7 @@ def workspace_status(ws: Workspace) -> dict[str, Any]:
     for stage in STAGES:
         failures = ws.failure_records(stage)
         if stage == "ingest":
-            per = {o: (DONE, "") for o in ids}
+            per = {o: _ingest_state(ws, o) for o in ids}
             per.update({o: (FAILED, f["reason"]) for o, f in failures.items() if o not in per})
         elif stage == "rasterize":
             per = _rasterize_states(ws, ids, failures, states)
@@ -114,11 +135,13 @@ def _rasterize_states(ws: Workspace, ids: list[str], failures: dict[str, dict], 
 
 
 def _view_failures(ws: Workspace, stage: str, done: list[str]) -> int:
-    """Item failures inside finished objects: views that ingest or segment could not use
-    (the later stages' records keep no per-view status, so they are not read)."""
+    """Item failures inside finished objects: views that ingest, segment or query could not
+    use (refine's and rasterize's records keep no per-view status, so they are not read)."""
     if stage == "ingest":
         return sum(len(ws.object_record(o).get("failed_views", [])) for o in done)
     if stage == "segment":
         return sum(1 for o in done for v in (ws.read_record(stage, o) or {}).get("views", {}).values()
                    if v.get("status") == "failed")
+    if stage == "query":
+        return sum(len((ws.read_record(stage, o) or {}).get("failed_views", [])) for o in done)
     return 0

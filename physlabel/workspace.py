@@ -107,7 +107,21 @@ class Workspace:
         return sorted(p.parent.name for p in base.glob("*/object.json"))
 
     def object_record(self, object_id: str) -> dict[str, Any]:
-        return read_json(self.object_dir(object_id) / "object.json")
+        return self._read_record_file(self.object_dir(object_id) / "object.json")
+
+    def _read_record_file(self, path: Path) -> dict[str, Any]:
+        """A record's content. One that is not a JSON object (cut off when a disk filled,
+        edited by hand) is an ItemError naming the file: that object fails, the others go on."""
+        rel = path.relative_to(self.root) if path.is_relative_to(self.root) else path
+        try:
+            record = read_json(path)
+        except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+            raise ItemError(f"{rel} is unreadable ({getattr(exc, 'msg', None) or exc.__class__.__name__}); "
+                            "redo the stage that wrote it with --force") from None
+        if not isinstance(record, dict):
+            raise ItemError(f"{rel} is unreadable (a JSON {type(record).__name__}, not an object); "
+                            "redo the stage that wrote it with --force")
+        return record
 
     @cached_property
     def resolved_root(self) -> str:
@@ -130,7 +144,7 @@ class Workspace:
 
     def read_record(self, stage: str, object_id: str) -> dict[str, Any] | None:
         path = self.record_path(stage, object_id)
-        return read_json(path) if path.is_file() else None
+        return self._read_record_file(path) if path.is_file() else None
 
     def write_record(self, stage: str, object_id: str, record: dict[str, Any]) -> None:
         atomic_write_json(self.record_path(stage, object_id), record)
@@ -209,12 +223,10 @@ class Workspace:
         atomic_write_json(self.root / "pipeline.json", config)
 
     def read_pipeline(self) -> dict[str, Any] | None:
-        path = self.root / "pipeline.json"
-        return read_json(path) if path.is_file() else None
+        return _read_summary(self.root / "pipeline.json")
 
     def read_report(self, stage: str) -> dict[str, Any] | None:
-        path = self.root / "reports" / f"{stage}.json"
-        return read_json(path) if path.is_file() else None
+        return _read_summary(self.root / "reports" / f"{stage}.json")
 
     def iter_records(self, stage: str) -> Iterator[tuple[str, dict[str, Any]]]:
         for object_id in self.object_ids():
@@ -226,7 +238,17 @@ class Workspace:
 def _read_failure(path: Path) -> tuple[str, dict[str, Any]]:
     try:
         rec = read_json(path)
-        return rec.get("object_id", path.stem), {"reason": rec["reason"], "kind": rec.get("kind", "item"),
-                                                 "time": rec.get("time")}
-    except (OSError, ValueError, KeyError):
+        return str(rec.get("object_id", path.stem)), {"reason": str(rec["reason"]), "kind": str(rec.get("kind", "item")),
+                                                      "time": rec.get("time")}
+    except (OSError, ValueError, KeyError, AttributeError):  # AttributeError: not a JSON object
         return path.stem, {"reason": "unreadable failure record", "kind": "item", "time": None}
+
+
+def _read_summary(path: Path) -> dict[str, Any] | None:
+    """A report or the pipeline settings: a summary each run rewrites, so one that cannot
+    be read (cut off, edited by hand) counts as absent rather than stopping `status`."""
+    try:
+        summary = read_json(path) if path.is_file() else None
+    except ValueError:
+        return None
+    return summary if isinstance(summary, dict) else None

@@ -333,3 +333,65 @@ def test_numeric_options_are_range_checked(tmp_path, cli_run, args):
     ws = _ws(tmp_path, n=1, segmented=False)
     result = cli_run(args[0], ws.root, *args[1:], ok=False)
     assert result.exit_code == 2 and "Invalid value" in result.output and "Traceback" not in result.output
+
+
+def _query_state(ws, object_id):
+    status = workspace_status(ws)["stages"]["query"]
+    return next((state, why) for state in ("failed", "stale", "incomplete", "blocked")
+                for o, why in (status["failures"] if state == "failed" else status["details"].get(state, {})).items()
+                if o == object_id) if object_id not in _done(ws, "query") else ("done", "")
+
+
+def _done(ws, stage):
+    status = workspace_status(ws)["stages"][stage]
+    named = set(status["failures"]) | {o for d in status["details"].values() for o in d}
+    return [o for o in ws.object_ids() if o not in named]
+
+
+def test_a_redo_that_fails_is_shown_failed_not_stale(tmp_path):
+    ws = _ws(tmp_path)
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    for png in (ws.object_dir("obj01") / "segment").glob("*.parts.png"):
+        png.unlink()  # every view of obj01 unreadable now
+    report = run_stage(ws, QueryStage(backend="mock", min_confidence=0.6), progress=False)
+    assert report.counts["failed"] == 1
+    state, why = _query_state(ws, "obj01")
+    assert state == "failed"
+    assert "no segmented parts" in why and "kept; it is stale: settings changed: min_confidence 0.5 -> 0.6" in why
+
+
+def test_views_query_could_not_read_are_counted_in_status(tmp_path):
+    ws = _ws(tmp_path)
+    (ws.object_dir("obj00") / "segment" / "000.parts.png").unlink()
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    assert "obj00" in _done(ws, "query")  # the other view was queried
+    assert workspace_status(ws)["stages"]["query"]["view_failures"] == 1
+
+
+def test_an_unreadable_record_fails_its_object_only_and_status_names_the_file(tmp_path):
+    ws = _ws(tmp_path, n=3)
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    segment = ws.record_path("segment", "obj00")
+    segment.write_bytes(segment.read_bytes()[:40])  # cut off, as by a disk that filled
+    own = ws.record_path("query", "obj01")
+    own.write_text("[1, 2]")  # edited by hand into something else
+    report = run_stage(ws, QueryStage(backend="mock", min_confidence=0.6), progress=False)
+    assert report.counts["failed"] == 1 and report.counts["done"] == 2  # obj01's own record is simply redone
+    assert json.loads(own.read_text())["answers"]
+    status = workspace_status(ws)["stages"]
+    assert "objects/obj00/segment.json is unreadable" in status["segment"]["failures"]["obj00"]
+    assert "objects/obj00/segment.json is unreadable" in status["query"]["failures"]["obj00"]
+
+
+def test_status_reads_through_damaged_summaries_and_failure_files(tmp_path):
+    ws = _ws(tmp_path)
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    (ws.root / "reports" / "query.json").write_text('{"calls_ma')
+    (ws.root / "pipeline.json").write_text("[1]")
+    (ws.root / "failures" / "query").mkdir(parents=True, exist_ok=True)
+    (ws.root / "failures" / "query" / "obj00.json").write_text("[1]")
+    (ws.object_dir("obj01") / "object.json").write_text('{"views": [')
+    status = workspace_status(ws)
+    assert status["pipeline"] is None
+    assert status["stages"]["query"]["failures"]["obj00"].startswith("unreadable failure record")
+    assert "objects/obj01/object.json is unreadable" in status["stages"]["ingest"]["failures"]["obj01"]

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Protocol
 
 from physlabel import __version__
-from physlabel.errors import UserError, storage_error
+from physlabel.errors import ItemError, UserError, storage_error
 from physlabel.fsutil import clean_stale_temps
 from physlabel.identity import fingerprint
 from physlabel.stages.executors import make_executor
@@ -113,9 +113,16 @@ class ObjectWork:
     def __call__(self, object_id: str) -> Outcome:
         ws, stage = self.ws, self.stage
         upstream_fp = ws.record_fingerprint(stage.upstream, object_id)
-        if upstream_fp is None or ws.stale_link(stage.upstream, object_id) is not None:
-            return Outcome(WAITING)
-        current = ws.read_record(stage.name, object_id)
+        try:
+            if upstream_fp is None or ws.stale_link(stage.upstream, object_id) is not None:
+                return Outcome(WAITING)
+        except ItemError as exc:  # an upstream record that cannot be read: this object fails, others go on
+            ws.record_failure(stage.name, object_id, str(exc), kind=ITEM)
+            return Outcome(FAILED, str(exc), ITEM)
+        try:
+            current = ws.read_record(stage.name, object_id)
+        except ItemError:  # its own record unreadable: redone, and replaced once done
+            current = None
         if (current is not None and not self.force and current.get("upstream") == upstream_fp
                 and current.get("config_fingerprint") == self.config_fp and not current.get("incomplete")):
             return Outcome(SKIPPED)
