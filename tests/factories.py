@@ -124,6 +124,17 @@ def abo500_scene(src: Path, scene: str, views: int = 2, split: str = "train", ma
     return root
 
 
+def ingested(tmp_path: Path, n: int = 2, views: int = 2):
+    """A workspace at tmp_path/ws of `n` folder objects obj00.. ingested from tmp_path/src."""
+    from physlabel.ingest import ingest
+    from physlabel.workspace import Workspace
+
+    for i in range(n):
+        folder_object(tmp_path / "src", f"obj{i:02d}", views=views)
+    ingest(tmp_path / "src", tmp_path / "ws", progress=False)
+    return Workspace.open(tmp_path / "ws")
+
+
 def segment_record(ws, object_id: str) -> None:
     """segment.json with the ground-truth part maps copied as the segmentation."""
     from physlabel.fsutil import atomic_write_bytes

@@ -12,7 +12,6 @@ import pytest
 
 import factories as f
 from physlabel.errors import ServiceUnavailable, UserError
-from physlabel.ingest import ingest
 from physlabel.query.stage import QueryStage
 from physlabel.refine.stage import RefineStage
 from physlabel.stages.rasterize import rasterize
@@ -28,10 +27,7 @@ LOW_CONFIDENCE = json.dumps({"material": "wood", "shore_scale": "D", "shore_min"
 
 
 def _ws(tmp_path, n=2, views=2, segmented=True) -> Workspace:
-    for i in range(n):
-        f.folder_object(tmp_path / "src", f"obj{i:02d}", views=views)
-    ingest(tmp_path / "src", tmp_path / "ws", progress=False)
-    ws = Workspace.open(tmp_path / "ws")
+    ws = f.ingested(tmp_path, n, views)
     if segmented:
         for o in ws.object_ids():
             f.segment_record(ws, o)
@@ -395,3 +391,47 @@ def test_status_reads_through_damaged_summaries_and_failure_files(tmp_path):
     assert status["pipeline"] is None
     assert status["stages"]["query"]["failures"]["obj00"].startswith("unreadable failure record")
     assert "objects/obj01/object.json is unreadable" in status["stages"]["ingest"]["failures"]["obj01"]
+
+
+class _Killed(BaseException):
+    """Stands for SIGKILL: nothing below run_item catches it."""
+
+
+def test_a_redo_killed_midway_leaves_the_record_in_force_with_its_own_maps(tmp_path, monkeypatch):
+    import physlabel.segment.stage as seg
+    from physlabel.imageio import ids_in, read_label_png
+    from physlabel.segment.classical import ClassicalConfig
+    from physlabel.segment.stage import SegmentConfig, segment
+
+    ws = _ws(tmp_path, n=1, views=2, segmented=False)
+    segment(ws, progress=False)
+    before = ws.read_record("segment", "obj00")
+
+    def maps_match(record):
+        for entry in record["views"].values():
+            parts = read_label_png(ws.object_file("obj00", entry["parts"]))
+            assert ids_in(parts)[1:] == [p["id"] for p in entry["info"]]
+            assert [int((parts == p["id"]).sum()) for p in entry["info"]] == [p["area"] for p in entry["info"]]
+
+    real = seg.segment_view
+    calls = []
+
+    def killed_after_the_first_view(*args, **kw):
+        calls.append(1)
+        if len(calls) == 2:
+            raise _Killed
+        return real(*args, **kw)
+
+    monkeypatch.setattr(seg, "segment_view", killed_after_the_first_view)
+    other = SegmentConfig(classical=ClassicalConfig(superpixels=60, threshold=40.0, no_depth_threshold=40.0))
+    with pytest.raises(_Killed):
+        segment(ws, other, progress=False)
+    assert ws.read_record("segment", "obj00") == before  # still in force ...
+    maps_match(before)  # ... and still naming the maps it was made from
+    monkeypatch.setattr(seg, "segment_view", real)
+    segment(ws, other, progress=False)  # the redo, done: its own maps, and nothing else left
+    after = ws.read_record("segment", "obj00")
+    assert after != before
+    maps_match(after)
+    named = {Path(e[k]).name for e in after["views"].values() for k in ("parts", "foreground")}
+    assert {p.name for p in (ws.object_dir("obj00") / "segment").glob("*.png")} == named

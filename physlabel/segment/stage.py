@@ -1,7 +1,9 @@
 """SegmentStage: per object, per view: foreground, backend, post-processing, files, record."""
 from __future__ import annotations
 
+import hashlib
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -86,15 +88,34 @@ def segment_view(ws: Workspace, object_id: str, view: dict, cfg: SegmentConfig, 
         raw, scores = backend(rgb, fg, depth)
     parts, info = clean_part_map(raw, fg, cfg.post.for_backend(cfg.effective_backend), scores)
     folder = ws.object_dir(object_id) / "segment"
-    atomic_write_bytes(folder / f"{name}.parts.png", write_label_png(parts))
-    atomic_write_bytes(folder / f"{name}.fg.png", write_label_png(fg.astype(np.uint8) * 255))
-    entry = {"status": "ok", "parts": f"segment/{name}.parts.png", "foreground": f"segment/{name}.fg.png",
+    parts_file = _write_beside(folder, f"{name}.parts", write_label_png(parts))
+    fg_file = _write_beside(folder, f"{name}.fg", write_label_png(fg.astype(np.uint8) * 255))
+    entry = {"status": "ok", "parts": f"segment/{parts_file}", "foreground": f"segment/{fg_file}",
              "foreground_source": fg_source, "info": info,
              # readers then need only the part map (labels.read_part_map)
              "parts_cover_foreground": not bool((fg & (parts == 0)).any())}
     if cfg.effective_backend == "sam2" and no_part_masks(raw, fg):
         entry["no_part_masks"] = NO_PART_MASKS  # the view is one part: say so, never pass it as segmented
     return entry, rgb, parts
+
+
+def _write_beside(folder: Path, stem: str, data: bytes) -> str:
+    """Write a view's map as `stem.png`, unless that file holds other bytes: a redo then
+    writes `stem.<digest>.png` beside it, so the record still in force (a redo killed
+    before its record is written leaves it standing) keeps naming the files it was made
+    from. The files no record names any more go once the new record is in (`prune`)."""
+    name = f"{stem}.png"
+    path = folder / name
+    try:
+        same = path.read_bytes() == data
+    except FileNotFoundError:
+        same = None
+    if same is False:
+        name = f"{stem}.{hashlib.sha1(data).hexdigest()[:12]}.png"
+        path = folder / name
+    if same is not True:
+        atomic_write_bytes(path, data)
+    return name
 
 
 NO_PART_MASKS = "SAM2 returned no part masks for this view (at most the whole object): one part"
@@ -161,6 +182,14 @@ class SegmentStage:
             write_preview(ws.object_dir(object_id) / "segment" / "preview.png", previews)
         cfg = self.config()
         return {"views": views, "backend": cfg["backend"], "params": cfg}
+
+    def prune(self, ws: Workspace, object_id: str, produced: dict[str, Any]) -> None:
+        """Once the new record is written: remove the view maps it does not name (an
+        earlier result's, or those of a redo that was killed)."""
+        named = {Path(v[key]).name for v in produced.get("views", {}).values() for key in ("parts", "foreground") if v.get(key)}
+        for path in (ws.object_dir(object_id) / "segment").glob("*.png"):
+            if path.name not in named and (".parts." in path.name or ".fg." in path.name):
+                path.unlink(missing_ok=True)
 
 
 def segment(ws: Workspace, cfg: SegmentConfig = SegmentConfig(), *, force: bool = False, workers: int = 1,

@@ -4,10 +4,12 @@ The shard plan is fixed before any work (objects sorted by id, grouped by split,
 `shard_size` rows a file, an object never split across files unless it alone is larger),
 so file names and contents do not depend on workers or on where a previous run stopped.
 Each shard carries a fingerprint of its inputs; a rerun rewrites only missing or stale
-shards. Memory is bounded by one row group of rows.
+shards and those written without an object of their plan (it failed: it gets another try).
+Memory is bounded by one row group of rows.
 """
 from __future__ import annotations
 
+import collections
 import hashlib
 import json
 import contextlib
@@ -15,7 +17,7 @@ import logging
 import re
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -26,10 +28,10 @@ from tqdm import tqdm
 
 from physlabel import __version__
 from physlabel.errors import ItemError, UserError
-from physlabel.fsutil import atomic_write_json, read_json
+from physlabel.fsutil import atomic_write_json
 from physlabel.imageio import ids_in, is_plain_8bit_png
-from physlabel.labels import (LABEL_SOURCES, PartLabel, part_labels, read_part_map, resolve_source, upstream_stages,
-                              usable_label_count)
+from physlabel.labels import (LABEL_SOURCES, PartLabel, StoredPartMap, part_labels, read_part_map, resolve_source,
+                              upstream_stages, usable_label_count)
 from physlabel.holdout import shard_metadata, workspace_holdout
 from physlabel.material_table import MaterialTable
 from physlabel.physics import YOUNGS_MODES, part_physics
@@ -126,17 +128,60 @@ def paint_view(fg: np.ndarray, parts: np.ndarray, labels: dict[int, PartLabel],
     return index, palette, False
 
 
+@dataclass
+class RasterizeReport(StageReport):
+    """A stage report that also counts, by reason, the views left out of the objects written
+    this run: a view upstream made no part map for is no failure, but the report says why a
+    shard has fewer rows than its objects have views."""
+
+    views_left_out: collections.Counter = field(default_factory=collections.Counter)
+
+    def summary(self) -> str:
+        text = super().summary()
+        if self.views_left_out:
+            top = "; ".join(f"{n}x {r}" for r, n in self.views_left_out.most_common(3))
+            n = sum(self.views_left_out.values())
+            text += f"\n  {n} view{'s' if n != 1 else ''} left out (no part map upstream): {top}"
+        return text
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**super().as_dict(), "views_left_out": {"count": sum(self.views_left_out.values()),
+                                                         "reasons": dict(self.views_left_out.most_common(20))}}
+
+
+def _upstream_left_out(view: dict[str, Any], segment_views: dict[str, Any], source: str) -> str | None:
+    """Why upstream made no part map for the view (segment failed on it, no ground-truth
+    map), or None: it made one, so the view belongs in the shard."""
+    if source == "gt":
+        return None if view.get("gt_parts") else "no ground-truth part map"
+    entry = segment_views.get(view["name"])
+    if not entry:
+        return "not segmented"
+    return None if entry.get("status") == "ok" else f"segment failed: {entry.get('reason', 'no reason given')}"
+
+
+def _stored_part_map(ws: Workspace, object_id: str, view: dict[str, Any], source: str) -> StoredPartMap:
+    """read_part_map for a view upstream made a part map for: a missing or unreadable file
+    fails the object with the view's name, rather than the view vanishing from the shard."""
+    try:
+        return read_part_map(ws, object_id, view, source)
+    except ItemError as exc:
+        reason, name = str(exc), view["name"]
+        raise ItemError(reason if reason.startswith(f"view {name}") else f"view {name}: {reason}") from None
+
+
 def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCache,
-                 color: bool = False) -> list[dict[str, Any]]:
+                 color: bool = False) -> tuple[list[dict[str, Any]], list[str]]:
+    """The object's rows, and why each view left out of them has no part map upstream."""
     record = ws.object_record(object_id)
     labels = part_labels(ws, object_id, source, human=True)  # a person's corrections win
-    rows, skipped = [], []
+    segment_views = {} if source == "gt" else (ws.read_record("segment", object_id) or {}).get("views", {})
+    rows, left_out = [], []
     for view in record["views"]:
-        try:
-            stored = read_part_map(ws, object_id, view, source)
-        except ItemError as exc:  # e.g. a view the segmenter could not split: the others go on
-            skipped.append(str(exc))
+        if (why := _upstream_left_out(view, segment_views, source)) is not None:
+            left_out.append(why)  # known upstream (status shows segment's); the others go on
             continue
+        stored = _stored_part_map(ws, object_id, view, source)
         view_labels = {pid: lab for (v, pid), lab in labels.items() if v == view["name"]}
         index, palette, is_part_map = paint_view(stored.fg, stored.parts, view_labels, physics)
         # the stored uint8 map's PNG is the index PNG when the two maps are one (about a
@@ -149,8 +194,8 @@ def _object_rows(ws: Workspace, object_id: str, source: str, physics: PhysicsCac
             K=view.get("K"), c2w=view.get("c2w"), mass_kg=record.get("mass_kg"), color=color,
             index_png=stored.png if reuse else None))
     if not rows:
-        raise ItemError(f"no view can be rasterized ({skipped[0] if skipped else 'no views'})")
-    return rows
+        raise ItemError(f"no view can be rasterized ({left_out[0] if left_out else 'no views'})")
+    return rows, left_out
 
 
 def _object_fingerprint(ws: Workspace, object_id: str, source: str) -> str:
@@ -199,14 +244,30 @@ def plan_shards(ws: Workspace, config: RasterizeConfig) -> tuple[dict[str, Any],
     return {"labels": config.labels, "shard_size": config.shard_size, "shards": shards}, excluded
 
 
-def _shard_is_current(path: Path, fingerprint: str) -> bool:
+def _shard_fingerprint(path: Path) -> str | None:
+    """The fingerprint of the inputs the shard was written from; None: no shard there."""
     if not path.is_file():
-        return False
+        return None
     try:
         meta = pq.read_schema(path).metadata or {}
     except Exception:  # a foreign or damaged file is rewritten
-        return False
-    return meta.get(FINGERPRINT_KEY.encode(), b"").decode() == fingerprint
+        return None
+    return meta.get(FINGERPRINT_KEY.encode(), b"").decode()
+
+
+def _shard_object_ids(path: Path) -> set[str]:
+    """The objects the shard holds (one small column read): its plan's objects that failed
+    when it was written are not among them."""
+    try:
+        return set(pq.read_table(path, columns=["object_id"]).column("object_id").to_pylist())
+    except Exception:  # a damaged file holds nothing usable and is rewritten
+        return set()
+
+
+def _shard_is_current(path: Path, fingerprint: str, objects: list[str]) -> bool:
+    """Written from the current inputs and holding every object of its plan: a shard written
+    while some of them failed is rewritten, so that they get another try."""
+    return _shard_fingerprint(path) == fingerprint and _shard_object_ids(path) == set(objects)
 
 
 def default_threads() -> int:
@@ -233,7 +294,7 @@ def rasterize(ws: Workspace, config: RasterizeConfig = RasterizeConfig(), *, for
 def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress: bool,
                pool: ThreadPoolExecutor | None, ahead: int) -> StageReport:
     start = time.perf_counter()
-    report = StageReport(stage="rasterize")
+    report = RasterizeReport(stage="rasterize")
     data_dir = ws.root / "shards" / "data"
     plan, excluded = plan_shards(ws, config)
     for object_id, reason in excluded.items():
@@ -250,19 +311,21 @@ def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress:
     try:
         for shard in plan["shards"]:
             path = data_dir / shard["file"]
-            if not force and _shard_is_current(path, shard["fingerprint"]):
+            if not force and _shard_is_current(path, shard["fingerprint"], shard["objects"]):
                 report.counts[SKIPPED] += len(shard["objects"])
+                held = list(shard["objects"])
                 written = pq.ParquetFile(path).metadata.num_rows
                 bar.update(shard["rows"])
             else:
-                written = write_shard(path, _shard_rows(ws, shard, config, physics, report, bar, pool, ahead),
+                held = []  # the objects that make it into the shard (a failed one does not)
+                written = write_shard(path, _shard_rows(ws, shard, config, physics, report, bar, pool, ahead, held),
                                       row_group_size=config.row_group_size, color=config.color_column,
                                       extra_metadata={FINGERPRINT_KEY: shard["fingerprint"],
                                                       **shard_metadata(workspace_holdout(ws.info))})
             c = counts[shard["split"]]
             c["files"] += 1
             c["rows"] += written
-            c["objects"] += len(shard["objects"])
+            c["objects"] += len(held)
     finally:
         bar.close()
     keep = {s["file"] for s in plan["shards"]}
@@ -280,28 +343,34 @@ def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress:
 
 
 def _shard_rows(ws: Workspace, shard: dict[str, Any], config: RasterizeConfig, physics: PhysicsCache,
-                report: StageReport, bar: tqdm, pool: ThreadPoolExecutor | None, ahead: int) -> Iterator[dict[str, Any]]:
-    def object_rows(object_id: str) -> tuple[Outcome, Any]:
-        return run_item(ws, "rasterize", object_id,
-                        lambda: _object_rows(ws, object_id, resolve_source(ws, object_id, config.labels), physics,
-                                             config.color_column))
+                report: RasterizeReport, bar: tqdm, pool: ThreadPoolExecutor | None, ahead: int,
+                held: list[str]) -> Iterator[dict[str, Any]]:
+    """The rows of the shard's objects in plan order; `held` gets the ids of those written."""
+    def object_rows(object_id: str) -> tuple[str, Outcome, Any]:
+        return object_id, *run_item(ws, "rasterize", object_id,
+                                    lambda: _object_rows(ws, object_id, resolve_source(ws, object_id, config.labels),
+                                                         physics, config.color_column))
 
     # Objects are painted ahead on the pool and their rows come back in plan order.
-    for outcome, rows in map_ordered(pool, object_rows, shard["objects"], ahead=ahead):
+    for object_id, outcome, result in map_ordered(pool, object_rows, shard["objects"], ahead=ahead):
         report.add(outcome)
         if outcome.status != FAILED:  # a failed object is left out of the shard; the others go on
+            rows, left_out = result
+            report.views_left_out.update(left_out)
+            held.append(object_id)
             bar.update(len(rows))
             yield from rows
 
 
 def current_shard_objects(ws: Workspace, config: RasterizeConfig) -> tuple[set[str], set[str], dict[str, str]]:
     """(objects whose shard holds their current labels, objects in any shard written so
-    far, objects the plan leaves out with the reason), for `physlabel status`."""
+    far, objects the plan leaves out with the reason), for `physlabel status`. Both sets
+    are what the files hold, not what their plan meant them to: an object that failed when
+    its shard was written is in neither."""
     plan, excluded = plan_shards(ws, config)
     data_dir = ws.root / "shards" / "data"
-    current = {o for shard in plan["shards"] if _shard_is_current(data_dir / shard["file"], shard["fingerprint"])
-               for o in shard["objects"]}
-    plan_path = ws.root / "shards" / "plan.json"
-    written = {o for shard in (read_json(plan_path)["shards"] if plan_path.is_file() else [])
-               if (data_dir / shard["file"]).is_file() for o in shard["objects"]}
+    held = {path.name: _shard_object_ids(path) for path in shard_files(data_dir)}
+    current = {o for shard in plan["shards"] if _shard_fingerprint(data_dir / shard["file"]) == shard["fingerprint"]
+               for o in held.get(shard["file"], set()) & set(shard["objects"])}
+    written = set().union(*held.values())
     return current, written, excluded

@@ -8,6 +8,10 @@ may define `preflight()` (checked once in the driver before any object, e.g. tha
 server answers), `summary(ws)` (workspace-wide figures for the report) and `close()`
 (called in the driver when the stage ends, e.g. to stop worker processes it started).
 
+A stage may also define `prune(ws, object_id, produced)`, called once its new record is
+written, to remove files that only the record it replaced named (segment writes a redo's
+maps beside the ones in force, so a killed redo leaves the old record and its files intact).
+
 `run_item` runs one item of any stage (ingest, the per-object stages, rasterize): it
 calls the work, classifies a failure (bad input, outside service, bug), records it and
 writes the record. `ObjectWork` decides per object: finished with these settings on these
@@ -127,7 +131,10 @@ class ObjectWork:
                 and current.get("config_fingerprint") == self.config_fp and not current.get("incomplete")):
             return Outcome(SKIPPED)
         produce = after_cleaning(ws, object_id, lambda: stage.process(ws, object_id))
-        outcome, _ = run_item(ws, stage.name, object_id, produce, self._record(upstream_fp))
+        outcome, produced = run_item(ws, stage.name, object_id, produce, self._record(upstream_fp))
+        prune = getattr(stage, "prune", None)  # files only the replaced record named
+        if produced is not None and prune is not None:
+            prune(ws, object_id, produced)
         return outcome
 
     def _record(self, upstream_fp: str) -> Callable[[dict[str, Any]], dict[str, Any]]:
