@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import json
 import os
 import stat
 import tempfile
 from pathlib import Path
-from typing import Any, BinaryIO, Iterator
+from typing import Any, BinaryIO, Callable, Iterator
 
 from physlabel.errors import ItemError, UserError
 
@@ -58,6 +59,33 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 def atomic_write_json(path: str | Path, obj: Any) -> None:
     atomic_write_text(path, dumps_lines(obj) + "\n")
+
+
+def write_beside(folder: Path, stem: str, suffix: str, data: bytes) -> str:
+    """Write `stem + suffix` in `folder`, unless that file holds other bytes: then write
+    `stem.<digest> + suffix` beside it, so that the record still in force keeps naming the
+    files it was made from until its replacement is written (a redo killed before then
+    leaves both intact). Returns the name written; `prune_unnamed` removes the files no
+    record names any more once the new record is in. The same bytes get the same name, so
+    a redo that changes nothing writes the same record."""
+    name = stem + suffix
+    try:
+        same = (folder / name).read_bytes() == data
+    except FileNotFoundError:
+        same = None
+    if same is False:
+        name = f"{stem}.{hashlib.sha1(data).hexdigest()[:12]}{suffix}"
+    if same is not True:
+        atomic_write_bytes(folder / name, data)
+    return name
+
+
+def prune_unnamed(folder: Path, named: set[str], ours: Callable[[str], bool] = lambda name: True) -> None:
+    """Remove the files of `folder` that `ours` claims and no record names (see write_beside)."""
+    if folder.is_dir():
+        for path in folder.iterdir():
+            if path.is_file() and path.name not in named and not path.name.endswith(".tmp") and ours(path.name):
+                path.unlink(missing_ok=True)
 
 
 def dumps_lines(obj: Any) -> str:

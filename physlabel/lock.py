@@ -19,6 +19,7 @@ from pathlib import Path
 
 from physlabel.errors import UserError, storage_error
 from physlabel.fsutil import clean_stale_temps
+from physlabel.redact import redact
 
 LOCK_NAME = ".lock"
 _held: dict[Path, list[int]] = {}  # resolved root -> [fd, depth]
@@ -45,7 +46,8 @@ class WorkspaceLock:
 
     def __init__(self, root: str | Path, command: str | None = None, *, clean_temps: bool = True):
         self.root = Path(root).resolve()
-        self.command = command or " ".join(["physlabel", *sys.argv[1:]])[:300]
+        # stored in the lock file and shown to a second writer: never a --url's user:password
+        self.command = redact(command or " ".join(["physlabel", *sys.argv[1:]]))[:300]
         self.clean_temps = clean_temps  # a run cleans once; a short write (a review correction) need not
         self.removed_temps = 0
 

@@ -29,6 +29,7 @@ from typing import Any, Iterator
 from physlabel.errors import ItemError, UserError
 from physlabel.fsutil import atomic_write_json, atomic_write_text, read_json, resolve_below, safe_join
 from physlabel.material_table import MaterialTable, load_table, table_to_toml
+from physlabel.redact import redact
 
 FORMAT_VERSION = 1
 STAGES = ("ingest", "segment", "query", "refine", "rasterize")
@@ -219,8 +220,9 @@ class Workspace:
         return WorkspaceLock(self.root, command, clean_temps=clean_temps)
 
     def write_pipeline(self, config: dict[str, Any]) -> None:
-        """The effective configuration of a `physlabel run` (per stage, every option)."""
-        atomic_write_json(self.root / "pipeline.json", config)
+        """The effective configuration of a `physlabel run` (per stage, every option), with
+        a --url's user:password masked."""
+        atomic_write_json(self.root / "pipeline.json", _redacted(config))
 
     def read_pipeline(self) -> dict[str, Any] | None:
         return _read_summary(self.root / "pipeline.json")
@@ -242,6 +244,16 @@ def _read_failure(path: Path) -> tuple[str, dict[str, Any]]:
                                                       "time": rec.get("time")}
     except (OSError, ValueError, KeyError, AttributeError):  # AttributeError: not a JSON object
         return path.stem, {"reason": "unreadable failure record", "kind": "item", "time": None}
+
+
+def _redacted(value: Any) -> Any:
+    if isinstance(value, str):
+        return redact(value)
+    if isinstance(value, dict):
+        return {k: _redacted(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_redacted(v) for v in value]
+    return value
 
 
 def _read_summary(path: Path) -> dict[str, Any] | None:

@@ -8,10 +8,12 @@ import sys
 import textwrap
 from pathlib import Path
 
+import cv2
 import pytest
 
 import factories as f
 from physlabel.errors import ServiceUnavailable, UserError
+from physlabel.ingest import ingest
 from physlabel.query.stage import QueryStage
 from physlabel.refine.stage import RefineStage
 from physlabel.stages.rasterize import rasterize
@@ -435,3 +437,49 @@ def test_a_redo_killed_midway_leaves_the_record_in_force_with_its_own_maps(tmp_p
     maps_match(after)
     named = {Path(e[k]).name for e in after["views"].values() for k in ("parts", "foreground")}
     assert {p.name for p in (ws.object_dir("obj00") / "segment").glob("*.png")} == named
+
+
+def _invert_source_image(tmp_path, object_id, view="000"):
+    path = tmp_path / "src" / object_id / f"{view}.png"
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    image[..., :3] = 255 - image[..., :3]
+    cv2.imwrite(str(path), image)
+
+
+def test_reingesting_changed_images_makes_that_object_stale_downstream(tmp_path):
+    ws = _ws(tmp_path)
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    _invert_source_image(tmp_path, "obj01")
+    ingest(tmp_path / "src", tmp_path / "ws", force=True, progress=False)
+    stages = _stages(ws)
+    assert set(stages["segment"]["details"]["stale"]) == {"obj01"}
+    view = next(v for v in ws.object_record("obj01")["views"] if v["name"] == "000")
+    stored = cv2.imread(str(ws.object_file("obj01", view["image"])), cv2.IMREAD_UNCHANGED)
+    assert (stored == cv2.imread(str(tmp_path / "src" / "obj01" / "000.png"), cv2.IMREAD_UNCHANGED)).all()
+    # the replaced image is gone; the unchanged ones kept their names
+    assert sorted(p.name for p in (ws.object_dir("obj01") / "views").glob("00[01]*.png")
+                  if ".mask" not in p.name and ".gt_parts" not in p.name) == [Path(view["image"]).name, "001.png"]
+
+
+def test_a_reingest_killed_midway_leaves_the_record_in_force_with_its_own_files(tmp_path, monkeypatch):
+    import physlabel.ingest.common as common
+
+    ws = _ws(tmp_path, n=1, views=2, segmented=False)
+    before = ws.object_record("obj00")
+    kept = {v["image"]: ws.object_file("obj00", v["image"]).read_bytes() for v in before["views"]}
+    for view in ("000", "001"):
+        _invert_source_image(tmp_path, "obj00", view)
+    real, images = common.write_beside, []
+
+    def killed_at_the_second_image(folder, stem, suffix, data):
+        if suffix == ".png" and "." not in stem:
+            images.append(stem)
+            if len(images) == 2:
+                raise _Killed
+        return real(folder, stem, suffix, data)
+
+    monkeypatch.setattr(common, "write_beside", killed_at_the_second_image)
+    with pytest.raises(_Killed):
+        ingest(tmp_path / "src", tmp_path / "ws", force=True, progress=False)
+    assert ws.object_record("obj00") == before
+    assert {name: ws.object_file("obj00", name).read_bytes() for name in kept} == kept

@@ -12,7 +12,7 @@ from physlabel.fsutil import is_utf8, printable
 from physlabel.holdout import apply_to_records as apply_holdout, for_ingest as holdout_for_ingest
 from physlabel.ingest.abo import AboLayout
 from physlabel.ingest.abo500 import Abo500Layout
-from physlabel.ingest.common import ingest_object
+from physlabel.ingest.common import ingest_object, prune_views
 from physlabel.ingest.folder import FolderLayout
 from physlabel.material_table import load_table
 from physlabel.stages.executors import LocalExecutor
@@ -57,7 +57,9 @@ class _IngestWork:
             pass  # an invalid id: ws.object_dir in after_cleaning fails it with the reason
         produce = after_cleaning(ws, object_id, lambda: ingest_object(ws, self.reader.load_object(object_id),
                                                                          views=self.views))
-        outcome, _ = run_item(ws, "ingest", object_id, produce, lambda record: {"version": __version__, **record})
+        outcome, record = run_item(ws, "ingest", object_id, produce, lambda record: {"version": __version__, **record})
+        if record is not None:
+            prune_views(ws, object_id, record)  # files only the replaced record named
         return outcome
 
 

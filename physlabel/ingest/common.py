@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 from dataclasses import dataclass, field
@@ -11,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from physlabel.errors import ItemError, UserError
-from physlabel.fsutil import atomic_write_bytes, atomic_path, printable, read_inside
+from physlabel.fsutil import printable, prune_unnamed, read_inside, write_beside
 from physlabel.holdout import split_of
 from physlabel.imageio import ids_in, load_depth, load_image, load_mask, read_label_png, write_label_png
 from physlabel.material_table import MaterialTable
@@ -137,8 +138,10 @@ def _ingest_view(ws: Workspace, obj: SourceObject, view: SourceView, gt_ids: set
     img = load_image(view.image, data=read(view.image))
     size = img.size
     K, c2w = validate_camera(view, size)
+    # Every file goes beside the one of the record in force, not over it (fsutil.write_beside):
+    # a re-ingest killed before its record leaves the old record with its own files.
     folder = ws.object_dir(object_id) / "views"
-    entry: dict[str, Any] = {"name": view.name, "image": f"views/{view.name}{img.ext}", "width": size[0],
+    entry: dict[str, Any] = {"name": view.name, "image": None, "width": size[0],
                              "height": size[1], "reencoded": img.reencoded, "source_file": view.image.name,
                              "K": K, "c2w": c2w, "mask": None, "depth": None, "gt_parts": None}
     mask = None
@@ -149,14 +152,13 @@ def _ingest_view(ws: Workspace, obj: SourceObject, view: SourceView, gt_ids: set
     if mask is not None:
         if not mask.any():
             raise ItemError(f"view {view.name}: the object mask is empty")
-        atomic_write_bytes(folder / f"{view.name}.mask.png", write_label_png(mask.astype(np.uint8) * 255))
-        entry["mask"] = f"views/{view.name}.mask.png"
+        entry["mask"] = "views/" + write_beside(folder, f"{view.name}.mask", ".png",
+                                                write_label_png(mask.astype(np.uint8) * 255))
     if view.depth is not None:
         depth = load_depth(view.depth, size, invalid_above=view.depth_invalid_above, data=read(view.depth))
-        with atomic_path(folder / f"{view.name}.depth.npy") as tmp:
-            with open(tmp, "wb") as f:
-                np.save(f, depth, allow_pickle=False)
-        entry["depth"] = f"views/{view.name}.depth.npy"
+        buf = io.BytesIO()
+        np.save(buf, depth, allow_pickle=False)
+        entry["depth"] = "views/" + write_beside(folder, f"{view.name}.depth", ".npy", buf.getvalue())
     if view.gt_parts is not None:
         parts = read_label_png(view.gt_parts, data=read(view.gt_parts), stored_dtype=True)
         if (parts.shape[1], parts.shape[0]) != size:
@@ -164,13 +166,20 @@ def _ingest_view(ws: Workspace, obj: SourceObject, view: SourceView, gt_ids: set
         unknown = set(ids_in(parts)) - {0} - (gt_ids or set())
         if unknown:
             raise ItemError(f"view {view.name}: part ids {sorted(unknown)[:5]} are not in gt/parts.json")
-        atomic_write_bytes(folder / f"{view.name}.gt_parts.png", write_label_png(parts))
-        entry["gt_parts"] = f"views/{view.name}.gt_parts.png"
+        entry["gt_parts"] = "views/" + write_beside(folder, f"{view.name}.gt_parts", ".png", write_label_png(parts))
         if mask is not None:  # readers of both then need only the part map (labels.read_part_map)
             entry["gt_covers_mask"] = not bool((mask & (parts == 0)).any())
     # Image bytes last among the view's files: a view entry exists only in the record.
-    atomic_write_bytes(folder / f"{view.name}{img.ext}", img.data)
+    entry["image"] = "views/" + write_beside(folder, view.name, img.ext, img.data)
     return entry
+
+
+def prune_views(ws: Workspace, object_id: str, record: dict[str, Any]) -> None:
+    """Once the object's new record is written: remove the view files it does not name
+    (those of the record it replaced, or of a re-ingest that was killed)."""
+    named = {Path(v[key]).name for v in record.get("views", []) for key in ("image", "mask", "depth", "gt_parts")
+             if v.get(key)}
+    prune_unnamed(ws.object_dir(object_id) / "views", named)
 
 
 def _validate_gt(gt: dict[str, dict[str, Any]], table: MaterialTable) -> dict[str, dict[str, Any]]:

@@ -27,7 +27,8 @@ from physlabel.query.panels import PanelComposer
 from physlabel.query.panel_pool import close_panel_pools, panel_pool
 from physlabel.stages.executors import map_ordered
 from physlabel.identity import fingerprint
-from physlabel.vlm.base import TRANSIENT_KINDS, EncodedImage, VLMRequest, backend_identity, build_backend
+from physlabel.vlm.base import (TRANSIENT_KINDS, EncodedImage, VLMRequest, backend_identity, build_backend,
+                                stop_on_setup_failure)
 from physlabel.vlm.cache import CallCache
 from physlabel.vlm.client import CallResult, VLMClient
 from physlabel.vlm.prompts import load_template, render
@@ -266,10 +267,13 @@ def invalid_kind(result: CallResult, error: str) -> tuple[str, str]:
 def check_calls(results: list[CallResult]) -> None:
     """An object whose model calls failed is a failed object, never a finished one with
     `error` answers: transient (server down, slow, overloaded) when any failure was, so the
-    next run asks again; the answers that came back are in the cache and are not re-asked."""
+    next run asks again; the answers that came back are in the cache and are not re-asked.
+    A call the setup failed (key refused, no such model) stops the stage instead."""
     failed = [r for r in results if r.text is None]
     if not failed:
         return
+    for result in failed:
+        stop_on_setup_failure(result.error_kind, result.error)
     kinds = collections.Counter(r.error_kind for r in failed)
     first = next(r for r in failed if r.error_kind == kinds.most_common(1)[0][0])
     others = "".join(f"; {n}x {k}" for k, n in kinds.most_common()[1:])
@@ -289,7 +293,7 @@ def _gt_part_for(gt_parts: dict, material: str, gt_map: np.ndarray, parts: np.nd
 
 def query_report(ws: Workspace) -> dict[str, Any]:
     """Totals over the workspace's query records: calls, failures by kind, latency, tokens."""
-    made = cached = 0
+    made = cached = failed_views = 0
     statuses: dict[str, int] = {}
     kinds: dict[str, int] = {}
     latencies: list[float] = []
@@ -297,6 +301,7 @@ def query_report(ws: Workspace) -> dict[str, Any]:
     for _, rec in ws.iter_records("query"):
         made += rec.get("calls", {}).get("made", 0)
         cached += rec.get("calls", {}).get("cached", 0)
+        failed_views += len(rec.get("failed_views", []))
         for k in tokens:
             tokens[k] += rec.get("usage", {}).get(k, 0)
         for a in rec.get("answers", []):
@@ -309,5 +314,6 @@ def query_report(ws: Workspace) -> dict[str, Any]:
     if latencies:
         q = statistics.quantiles(latencies, n=100, method="inclusive") if len(latencies) > 1 else latencies * 99
         pct = {"p50": q[49], "p90": q[89], "p99": q[98], "max": max(latencies)}
-    return {"calls_made": made, "calls_cached": cached, "answers": statuses, "failures_by_kind": kinds,
+    return {"calls_made": made, "calls_cached": cached, "answers": statuses, "failed_views": failed_views,
+            "failures_by_kind": kinds,
             "latency_s": pct, "tokens": tokens}

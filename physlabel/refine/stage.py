@@ -14,7 +14,7 @@ from physlabel.query.stage import VLMStage, invalid_kind
 from physlabel.refine.composite import build_composite, parse_corrections, refine_schema
 from physlabel.refine.correspondence import ViewParts, build_tracks
 from physlabel.refine.vote import vote
-from physlabel.vlm.base import TRANSIENT_KINDS, VLMRequest
+from physlabel.vlm.base import TRANSIENT_KINDS, VLMRequest, stop_on_setup_failure
 from physlabel.vlm.prompts import render
 from physlabel.workspace import Workspace
 
@@ -106,6 +106,7 @@ class RefineStage(VLMStage):
         info: dict[str, Any] = {"cached": result.cached, "attempts": result.attempts, "latency_s": round(result.latency_s, 4),
                                 "finish_reason": result.finish_reason}
         if result.text is None:
+            stop_on_setup_failure(result.error_kind, result.error)  # not a record with the vote's labels alone
             return {}, {**info, "status": "failed", "error_kind": result.error_kind, "reason": result.error}
         good, dropped = parse_corrections(result.text, comp.tags, parts_of, vocabulary)
         if good is None:

@@ -1,7 +1,6 @@
 """SegmentStage: per object, per view: foreground, backend, post-processing, files, record."""
 from __future__ import annotations
 
-import hashlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -9,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from physlabel.errors import ItemError, UserError
-from physlabel.fsutil import atomic_write_bytes
+from physlabel.fsutil import prune_unnamed, write_beside
 from physlabel.identity import model_identity
 from physlabel.imageio import load_depth, load_mask, read_rgb, write_label_png
 from physlabel.segment.classical import ClassicalConfig, segment_classical
@@ -88,8 +87,9 @@ def segment_view(ws: Workspace, object_id: str, view: dict, cfg: SegmentConfig, 
         raw, scores = backend(rgb, fg, depth)
     parts, info = clean_part_map(raw, fg, cfg.post.for_backend(cfg.effective_backend), scores)
     folder = ws.object_dir(object_id) / "segment"
-    parts_file = _write_beside(folder, f"{name}.parts", write_label_png(parts))
-    fg_file = _write_beside(folder, f"{name}.fg", write_label_png(fg.astype(np.uint8) * 255))
+    # beside the maps of the record in force, not over them (fsutil.write_beside)
+    parts_file = write_beside(folder, f"{name}.parts", ".png", write_label_png(parts))
+    fg_file = write_beside(folder, f"{name}.fg", ".png", write_label_png(fg.astype(np.uint8) * 255))
     entry = {"status": "ok", "parts": f"segment/{parts_file}", "foreground": f"segment/{fg_file}",
              "foreground_source": fg_source, "info": info,
              # readers then need only the part map (labels.read_part_map)
@@ -97,25 +97,6 @@ def segment_view(ws: Workspace, object_id: str, view: dict, cfg: SegmentConfig, 
     if cfg.effective_backend == "sam2" and no_part_masks(raw, fg):
         entry["no_part_masks"] = NO_PART_MASKS  # the view is one part: say so, never pass it as segmented
     return entry, rgb, parts
-
-
-def _write_beside(folder: Path, stem: str, data: bytes) -> str:
-    """Write a view's map as `stem.png`, unless that file holds other bytes: a redo then
-    writes `stem.<digest>.png` beside it, so the record still in force (a redo killed
-    before its record is written leaves it standing) keeps naming the files it was made
-    from. The files no record names any more go once the new record is in (`prune`)."""
-    name = f"{stem}.png"
-    path = folder / name
-    try:
-        same = path.read_bytes() == data
-    except FileNotFoundError:
-        same = None
-    if same is False:
-        name = f"{stem}.{hashlib.sha1(data).hexdigest()[:12]}.png"
-        path = folder / name
-    if same is not True:
-        atomic_write_bytes(path, data)
-    return name
 
 
 NO_PART_MASKS = "SAM2 returned no part masks for this view (at most the whole object): one part"
@@ -187,9 +168,7 @@ class SegmentStage:
         """Once the new record is written: remove the view maps it does not name (an
         earlier result's, or those of a redo that was killed)."""
         named = {Path(v[key]).name for v in produced.get("views", {}).values() for key in ("parts", "foreground") if v.get(key)}
-        for path in (ws.object_dir(object_id) / "segment").glob("*.png"):
-            if path.name not in named and (".parts." in path.name or ".fg." in path.name):
-                path.unlink(missing_ok=True)
+        prune_unnamed(ws.object_dir(object_id) / "segment", named, lambda name: ".parts." in name or ".fg." in name)
 
 
 def segment(ws: Workspace, cfg: SegmentConfig = SegmentConfig(), *, force: bool = False, workers: int = 1,

@@ -12,7 +12,7 @@ import inspect
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from physlabel.errors import UserError
+from physlabel.errors import ServiceUnavailable, UserError
 
 BACKENDS = ("http", "local", "mock")
 
@@ -99,6 +99,18 @@ class Completion:
 # Call failures that say nothing about the item (the server was down, slow or overloaded):
 # the object fails as transient and the next run asks again.
 TRANSIENT_KINDS = frozenset({"connection", "connection_refused", "timeout", "http_5xx", "http_429", "bad_response"})
+# Call failures that say the setup is wrong, not the item: the server refused the client
+# (HTTP 401, 403, 407: the API key) or has no such model or endpoint (404). Every call would
+# fail alike, so the stage stops with one line (stop_on_setup_failure) and the objects stay
+# to do for the next run. A 400, 413 or 422 refuses this one request: an item error.
+SETUP_KINDS = frozenset({"http_auth", "http_not_found"})
+
+
+def stop_on_setup_failure(kind: str | None, error: str | None) -> None:
+    """Stop the stage (ServiceUnavailable: one line, nothing recorded against the object)
+    when a call failed for a reason no object can get past."""
+    if kind in SETUP_KINDS:
+        raise ServiceUnavailable(f"{error}; finished objects are kept, rerun once it is fixed")
 
 
 class VLMError(Exception):

@@ -2,8 +2,10 @@
 
 It is a mock: it answers with `answer_fn(request_json) -> str` (the message content) and
 can inject faults per request: slow answers, HTTP 500, 429 with Retry-After, malformed
-JSON content, a wrong material, a truncated body, a hang past the client's timeout, or an
-answer cut off by the token budget (`length`: half the content, finish_reason "length").
+JSON content, a wrong material, a truncated body, a hang past the client's timeout, an
+answer cut off by the token budget (`length`: half the content, finish_reason "length"),
+or a refusal (HTTP 400, 401, 403, 404, 407, 413, 422) whose message echoes the request's
+Authorization header, as some servers' messages do.
 Binds to 127.0.0.1 only.
 """
 from __future__ import annotations
@@ -16,7 +18,8 @@ import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any, Callable
 
-FAULTS = ("slow", "500", "429", "malformed", "wrong_material", "truncated", "hang", "length")
+REFUSALS = ("400", "401", "403", "404", "407", "413", "422")  # answered at once with that status
+FAULTS = ("slow", "500", "429", *REFUSALS, "malformed", "wrong_material", "truncated", "hang", "length")
 
 
 def default_answer(body: dict[str, Any]) -> str:
@@ -115,6 +118,9 @@ class FakeVLMServer:
                     return self._send(500, b'{"error": {"message": "injected: engine dead", "code": 500}}')
                 if fault == "429":
                     return self._send(429, b'{"error": "slow down"}', {"Retry-After": server.retry_after})
+                if fault in REFUSALS:  # echoes the credentials, as some servers' messages do
+                    message = f"injected: refused (Authorization: {self.headers.get('Authorization', 'none')})"
+                    return self._send(int(fault), json.dumps({"error": {"message": message, "code": int(fault)}}).encode())
                 content = server.answer_fn(body)
                 finish = "stop"
                 if fault in ("malformed", "length"):

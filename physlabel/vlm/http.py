@@ -11,10 +11,15 @@ compact JSON form (vlm/constrain.py), which leaves no whitespace for a model to 
 max_tokens is sized from the schema (the longest compact answer) unless given.
 Retries with exponential backoff and full jitter on connection errors, timeouts, truncated
 or non-JSON bodies, 5xx and 429 (Retry-After honoured); a shared requests-per-second cap.
-The API key comes from an environment variable and is never logged, stored or cached.
+An answer that refuses the client (401, 403, 407) or has no such model or endpoint (404)
+is a setup failure (base.SETUP_KINDS), not the item's; other 4xx refuse that one request.
+The API key comes from an environment variable (else the URL's user:password, sent as
+Basic auth) and is never logged, stored or cached: every message that could show it (a
+server's echo of the request, the URL) passes through physlabel/redact.py.
 """
 from __future__ import annotations
 
+import base64
 import email.utils
 import logging
 import os
@@ -23,11 +28,13 @@ import re
 import threading
 import time
 import uuid
-from typing import Any
+from typing import Any, Iterable
+from urllib.parse import unquote, urlsplit
 
 import json
 
 from physlabel.errors import ServiceUnavailable, UserError
+from physlabel.redact import redact
 from physlabel.vlm.base import Completion, VLMError, VLMRequest, image_b64, turns
 from physlabel.vlm.constrain import compact_regex, gbnf, token_budget
 from physlabel.vlm.transport import ConnectionRefused, Transport, TransportError, TransportTimeout
@@ -39,6 +46,7 @@ DEFAULT_KEY_ENV = "PHYSLABEL_API_KEY"
 # instead of failing every remaining object one by one.
 MAX_CONSECUTIVE_REFUSALS = 20
 FREE_TEXT_TOKENS = 1024  # max_tokens of an answer without a schema (ask, describe) unless given
+AUTH_STATUSES = (401, 403, 407)  # the server (or a proxy) refuses this client: the key, not the item
 
 
 class RateLimiter:
@@ -84,11 +92,13 @@ class HttpBackend:
         if dialect not in DIALECTS:
             raise UserError(f"unknown server dialect {dialect!r} (choose from {', '.join(DIALECTS)})")
         if not url or not url.startswith(("http://", "https://")):
-            raise UserError(f"--url must be an http(s) URL of the server, got {url!r}")
+            raise UserError(f"--url must be an http(s) URL of the server, got {redact(str(url))!r}")
         if not model:
             raise UserError("--model is required with --backend http (the server's model name)")
         base = url.rstrip("/")
-        self.base_url = base[:-3] if base.endswith("/v1") else base
+        self.base_url = base[:-3] if base.endswith("/v1") else base  # with any user:password: requests only
+        self.shown_url = redact(self.base_url)  # what messages name
+        self._basic = basic_credentials(self.base_url)  # once: the header is built for every request
         self.model, self.dialect = model, dialect
         self.concurrency = max(1, int(concurrency))
         self.timeout = (connect_timeout, read_timeout)
@@ -111,7 +121,7 @@ class HttpBackend:
         ServiceUnavailable, if not). llama.cpp servers answer with whatever model they
         loaded whatever the request names, so for them only the answer is checked."""
         url = f"{self.base_url}/api/tags" if self.dialect == "ollama" else f"{self.base_url}/v1/models"
-        where = f"the model server at {self.base_url}"
+        where = f"the model server at {self.shown_url}"
         try:
             resp = self._http.request("GET", url, headers=self._headers(), read_timeout=min(self.timeout[1], 30.0))
         except ConnectionRefused:
@@ -120,16 +130,16 @@ class HttpBackend:
             raise ServiceUnavailable(f"{where} did not answer within {min(self.timeout[1], 30.0):g} s") from None
         except TransportError as exc:
             raise ServiceUnavailable(f"cannot reach {where} ({type(exc).__name__})") from None
-        if resp.status in (401, 403):
+        if resp.status in AUTH_STATUSES:
             raise ServiceUnavailable(f"{where} refused the API key (HTTP {resp.status}); set ${self.api_key_env}")
         if resp.status != 200:
-            raise ServiceUnavailable(f"{where} answered HTTP {resp.status} to {url}")
+            raise ServiceUnavailable(f"{where} answered HTTP {resp.status} to {redact(url)}")
         try:
             body = json.loads(resp.data)
             entries = body["models"] if self.dialect == "ollama" else body["data"]
             served = [str(m.get("name") or m.get("model") or m.get("id")) for m in entries]
         except (ValueError, KeyError, TypeError, AttributeError):
-            raise ServiceUnavailable(f"{where} is not an OpenAI-compatible server ({url} gave no model list)") from None
+            raise ServiceUnavailable(f"{where} is not an OpenAI-compatible server ({redact(url)} gave no model list)") from None
         if self.dialect in ("llamacpp", "llama-cpp-python") or self.model in served:
             return
         if self.dialect == "ollama" and f"{self.model}:latest" in served:
@@ -142,7 +152,7 @@ class HttpBackend:
             self._refusals = self._refusals + 1 if refused else 0
             stop = self._refusals >= MAX_CONSECUTIVE_REFUSALS
         if stop:
-            raise ServiceUnavailable(f"the model server at {self.base_url} refused {MAX_CONSECUTIVE_REFUSALS} calls "
+            raise ServiceUnavailable(f"the model server at {self.shown_url} refused {MAX_CONSECUTIVE_REFUSALS} calls "
                                      "in a row (it stopped?); finished objects are kept, rerun when it is back")
 
     def __getstate__(self):  # connections and locks are rebuilt in the receiving process
@@ -158,9 +168,35 @@ class HttpBackend:
     def _headers(self) -> dict[str, str]:
         headers = {"Content-Type": "application/json"}
         key = os.environ.get(self.api_key_env)  # read per call, never kept on the object
-        if key:
+        if key:  # the key wins over the URL's user:password
             headers["Authorization"] = f"Bearer {key}"
+        elif self._basic:
+            headers["Authorization"] = f"Basic {self._basic}"
         return headers
+
+    def _secrets(self) -> list[str]:
+        """Every form in which this client's credentials go out, for redact: the key's
+        value, the URL's password (or its user, when that alone is the token) and the Basic
+        header a server may echo."""
+        parts = urlsplit(self.base_url)
+        secret = parts.password if parts.password is not None else parts.username
+        return [s for s in (os.environ.get(self.api_key_env), secret, secret and unquote(secret), self._basic) if s]
+
+    def _server_message(self, body: bytes) -> str:
+        return server_message(body, self._secrets())
+
+    def _refused(self, status: int, body: bytes, url: str, attempt: int) -> VLMError:
+        """The error of a 4xx answer (not 429): the setup's (the key refused; no such model or
+        endpoint), which stops the stage, or this request's (too large, a bad image)."""
+        said = self._server_message(body)
+        if status in AUTH_STATUSES:
+            return VLMError("http_auth", f"the model server at {self.shown_url} refused the request (HTTP {status}{said}); "
+                                         f"check ${self.api_key_env} (--api-key-env) and --url", attempt)
+        if status == 404:
+            return VLMError("http_not_found", f"the model server at {self.shown_url} answered HTTP 404{said} to "
+                                              f"{urlsplit(url).path} (no such model or endpoint); check --model, --url "
+                                              "and --dialect", attempt)
+        return VLMError("http_4xx", f"request refused (HTTP {status}{said})", attempt)
 
     # --- payloads per dialect -------------------------------------------------------------
     def _budget(self, schema: dict[str, Any] | None) -> int:
@@ -263,12 +299,12 @@ class HttpBackend:
                 resp = self._http.request("POST", url, body=body, headers=self._headers())
                 status = resp.status
                 if status == 429:
-                    last_kind, last_msg = "http_429", f"rate limited (HTTP 429{server_message(resp.data)})"
+                    last_kind, last_msg = "http_429", f"rate limited (HTTP 429{self._server_message(resp.data)})"
                     wait = retry_after_seconds(resp.headers.get("Retry-After"))
                 elif status >= 500:
-                    last_kind, last_msg = "http_5xx", f"server error (HTTP {status}{server_message(resp.data)})"
+                    last_kind, last_msg = "http_5xx", f"server error (HTTP {status}{self._server_message(resp.data)})"
                 elif status >= 400:
-                    raise VLMError("http_4xx", f"request refused (HTTP {status}{server_message(resp.data)})", attempt)
+                    raise self._refused(status, resp.data, url, attempt)
                 else:
                     try:
                         text, usage, finish = self._parse(json.loads(resp.data))
@@ -294,15 +330,26 @@ class HttpBackend:
         raise VLMError(last_kind, f"{last_msg}; gave up after {self.max_retries + 1} attempts", self.max_retries + 1)
 
 
-def server_message(body: bytes) -> str:
-    """': <the server's own error message>' from an error body, or '' when it gave none."""
+def basic_credentials(url: str) -> str | None:
+    """base64 of the URL's user:password (HTTP Basic), or None when the URL has none."""
+    parts = urlsplit(url)
+    if parts.username is None:
+        return None
+    pair = f"{unquote(parts.username)}:{unquote(parts.password or '')}"
+    return base64.b64encode(pair.encode()).decode("ascii")
+
+
+def server_message(body: bytes, secrets: Iterable[str] = ()) -> str:
+    """': <the server's own error message>' from an error body, or '' when it gave none,
+    with `secrets` (and URL credentials) masked before it is cut to length, so that no
+    piece of a secret is left at the cut."""
     try:
         obj = json.loads(body)
         error = obj.get("error", obj) if isinstance(obj, dict) else obj
         message = error.get("message") or error.get("detail") if isinstance(error, dict) else error
     except (ValueError, AttributeError):
-        message = body[:200].decode("utf-8", "replace")
-    text = " ".join(str(message or "").split())[:200]
+        message = body[:4096].decode("utf-8", "replace")
+    text = " ".join(redact(str(message or ""), secrets).split())[:200]
     return f": {text}" if text else ""
 
 

@@ -1,0 +1,23 @@
+"""Secrets out of what is printed or stored: a URL's user:password and an API key's value.
+
+Error lines, server messages, the lock file and pipeline.json pass through `redact`; the
+requests themselves still carry the real credentials (physlabel/vlm/http.py).
+"""
+from __future__ import annotations
+
+import re
+from typing import Iterable
+
+MASK = "***"
+# scheme://user:password@ up to the host; a raw '@' in the password is taken in (greedy)
+_URL_CREDENTIALS = re.compile(r"\b([A-Za-z][A-Za-z0-9+.-]*://)[^/?#\s\"'<>,;]+@")
+
+
+def redact(text: str, secrets: Iterable[str | None] = ()) -> str:
+    """`text` fit to print or store: every URL's user:password masked (`http://***@host`)
+    and every given secret (an API key's value) replaced by the mask. Whatever shows or
+    stores a URL, a server's message or an error that may hold one passes through here."""
+    text = _URL_CREDENTIALS.sub(rf"\1{MASK}@", text)
+    for secret in sorted({s for s in secrets if s}, key=len, reverse=True):  # longest first: no partial leftovers
+        text = text.replace(secret, MASK)
+    return text
