@@ -127,6 +127,14 @@ def load_mask(path: str | Path, size: tuple[int, int] | None = None, threshold: 
     return img > threshold
 
 
+def check_same_size(what: str, image: np.ndarray, other: np.ndarray, other_name: str) -> None:
+    """ItemError when a map stored beside an image (its part map, its depth) is not the
+    image's size: a file replaced by hand, or from another view."""
+    if image.shape[:2] != other.shape[:2]:
+        raise ItemError(f"{what}: {other_name} is {other.shape[1]}x{other.shape[0]}, "
+                        f"the image is {image.shape[1]}x{image.shape[0]}")
+
+
 def read_label_png(path: str | Path, *, data: bytes | None = None, stored_dtype: bool = False) -> np.ndarray:
     """An integer id map (uint8/uint16 PNG) as int32, or as stored (`stored_dtype`: for
     callers that only compare and look up ids, a quarter of the bytes)."""

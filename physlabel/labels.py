@@ -75,6 +75,17 @@ def part_labels(ws: Workspace, object_id: str, source: str, *, human: bool = Fal
 
 
 def _source_labels(ws: Workspace, object_id: str, source: str) -> dict[tuple[str, int], PartLabel]:
+    if source not in ("gt", "refined", "raw"):
+        raise ValueError(f"unknown label source {source!r}")
+    try:
+        return _read_labels(ws, object_id, source)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:  # a record edited by hand, or cut off
+        what = {"gt": "object.json's ground truth", "refined": "refine.json's labels", "raw": "query.json's answers"}
+        raise ItemError(f"{what[source]} cannot be read ({type(exc).__name__}: {exc}); "
+                        "redo that stage with --force") from None
+
+
+def _read_labels(ws: Workspace, object_id: str, source: str) -> dict[tuple[str, int], PartLabel]:
     if source == "gt":
         gt = (ws.object_record(object_id).get("gt") or {}).get("parts")
         if gt is None:
@@ -97,7 +108,7 @@ def _source_labels(ws: Workspace, object_id: str, source: str) -> dict[tuple[str
             raise ItemError("no query record")
         return {(a["view"], int(a["part"])): PartLabel(a["material"], shore_midpoint(a), a.get("shore_scale"), "raw")
                 for a in record.get("answers", []) if a.get("status") == ACCEPTED}
-    raise ValueError(f"unknown label source {source!r}")
+    raise AssertionError(source)  # _source_labels checked it
 
 
 @dataclass(frozen=True)

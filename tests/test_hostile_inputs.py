@@ -641,3 +641,60 @@ def test_model_cache_damaged_during_a_run_stops_it_with_one_line(tmp_path):
     for call in (lambda: cache.get("k"), lambda: cache.put("k", {"text": "u"})):
         with pytest.raises(UserError, match=f"model-call cache {tmp_path / 'calls.sqlite'} became unreadable"):
             call()
+
+
+# --- records edited by hand into something else ----------------------------------------
+
+def _labelled(tmp_path, n=3) -> Workspace:
+    ws = f.ingested(tmp_path, n, views=2)
+    for o in ws.object_ids():
+        f.label_records(ws, o, {1: "wood", 2: "steel"})
+    return ws
+
+
+@pytest.mark.parametrize("edit,needle", [
+    (lambda r: r["answers"][0].update(part="one"), "query.json's answers cannot be read (ValueError"),
+    (lambda r: r["answers"][0].update(shore_min="x"), "query.json's answers cannot be read (ValueError"),
+    (lambda r: r.update(answers={"a": 1}), "query.json's answers cannot be read (AttributeError"),
+])
+def test_a_hand_edited_query_record_fails_rasterize_for_that_object_only(tmp_path, edit, needle):
+    from physlabel.stages.rasterize import RasterizeConfig, rasterize
+    from physlabel.status import workspace_status
+
+    ws = _labelled(tmp_path)
+    record = ws.read_record("query", "obj01")
+    edit(record)
+    ws.write_record("query", "obj01", record)
+    rasterize(ws, RasterizeConfig(labels="raw"), progress=False)
+    status = workspace_status(ws)["stages"]["rasterize"]  # reads through it too
+    assert status["done"] == 2
+    assert needle in status["details"]["blocked"]["obj01"]
+
+
+def test_an_unknown_split_in_object_json_leaves_that_object_out_of_the_shards(tmp_path):
+    from physlabel.stages.rasterize import RasterizeConfig, rasterize
+    from physlabel.status import workspace_status
+
+    ws = _labelled(tmp_path)
+    path = ws.record_path("ingest", "obj00")
+    path.write_text(json.dumps({**json.loads(path.read_text()), "split": "bogus"}))
+    rasterize(ws, RasterizeConfig(labels="gt"), progress=False)  # the ground truth: nothing upstream goes stale
+    status = workspace_status(ws)["stages"]["rasterize"]
+    assert status["done"] == 2 and "split 'bogus' is not one of" in status["details"]["blocked"]["obj00"]
+
+
+def test_a_part_map_of_another_size_fails_its_view_in_query_and_its_object_in_refine(tmp_path):
+    from physlabel.query.stage import QueryStage
+    from physlabel.refine.stage import RefineStage
+    from physlabel.stages.runner import run_stage
+
+    ws = f.ingested(tmp_path, 2, views=2)
+    for o in ws.object_ids():
+        f.segment_record(ws, o)
+    f.write_png(ws.object_dir("obj00") / "segment" / "000.parts.png", f.part_map(0)[:40, :30])
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    failed = ws.read_record("query", "obj00")["failed_views"]
+    assert [v["view"] for v in failed] == ["000"] and "its part map is 30x40, the image is" in failed[0]["reason"]
+    report = run_stage(ws, RefineStage(backend="mock"), progress=False)
+    assert report.counts["failed"] == 1 and report.counts["done"] == 1
+    assert "view 000: its part map is 30x40" in ws.failures("refine")["obj00"]

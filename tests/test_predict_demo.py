@@ -192,6 +192,23 @@ def test_predict_exit_status_when_an_input_fails(run, tmp_path, cli_run):
     assert ok.exit_code == 0
 
 
+@pytest.mark.parametrize("damage,needle", [
+    ("weights", "model.safetensors cannot be read"),
+    ("config", "holds a JSON list, not a training run's settings"),
+])
+def test_a_damaged_checkpoint_is_one_line_naming_the_file(run, tmp_path, cli_run, damage, needle):
+    copy = tmp_path / "run"
+    shutil.copytree(run, copy)
+    if damage == "weights":
+        weights = next(copy.glob("checkpoints/*/model.safetensors"))
+        weights.write_bytes(weights.read_bytes()[:100])  # cut off
+    else:
+        (copy / "config.json").write_text("[1, 2]")
+    _write(tmp_path / "good.png", _object_on_light(48, 48, (8, 40, 8, 40)))
+    result = cli_run("predict", tmp_path / "good.png", "--checkpoint", copy, "--out", tmp_path / "out", "-q", ok=False)
+    assert result.exit_code == 2 and needle in result.output and "Traceback" not in result.output
+
+
 def test_eval_and_points(run, tmp_path, cli_run):
     data = run.parent / "data"
     out = json.loads(cli_run("eval", data, "--checkpoint", run, "--split", "validation", "--json", "-q").output)

@@ -21,7 +21,7 @@ import numpy as np
 from physlabel.errors import ItemError, TransientError, UserError
 from physlabel.fsutil import atomic_write_bytes
 from physlabel.heap import keep_freed_buffers
-from physlabel.imageio import read_bgr, read_label_png
+from physlabel.imageio import check_same_size, read_bgr, read_label_png
 from physlabel.labels import gt_truth_of_parts, segment_foreground
 from physlabel.query.panels import PanelComposer
 from physlabel.query.panel_pool import close_panel_pools, panel_pool
@@ -223,6 +223,7 @@ def view_panels(job: PanelJob) -> tuple[list[tuple[dict[str, Any], bytes, str, d
     try:
         bgr = read_bgr(ws.object_file(object_id, view["image"]))
         parts = read_label_png(ws.object_file(object_id, seg["parts"]), stored_dtype=True)
+        check_same_size(f"view {view['name']}", bgr, parts, "its part map")
         fg = segment_foreground(ws, object_id, seg)  # None: the parts' pixels
     except (ItemError, OSError) as exc:
         return [], {"view": view["name"], "reason": str(exc)}

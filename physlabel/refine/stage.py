@@ -7,7 +7,7 @@ import numpy as np
 
 from physlabel.errors import ItemError, UserError
 from physlabel.fsutil import atomic_write_bytes
-from physlabel.imageio import load_depth, read_label_png, read_rgb
+from physlabel.imageio import check_same_size, load_depth, read_label_png, read_rgb
 from physlabel.labels import ACCEPTED, gt_truth_of_parts
 from physlabel.query.panels import encode
 from physlabel.query.stage import VLMStage, invalid_kind
@@ -51,9 +51,12 @@ class RefineStage(VLMStage):
             if not seg or seg.get("status") != "ok":
                 continue
             depth = load_depth(ws.object_file(object_id, view["depth"])) if view.get("depth") else None
+            rgb, parts = read_rgb(ws.object_file(object_id, view["image"])), read_label_png(ws.object_file(object_id, seg["parts"]))
+            check_same_size(f"view {view['name']}", rgb, parts, "its part map")
+            if depth is not None:
+                check_same_size(f"view {view['name']}", rgb, depth, "its depth map")
             views.append(ViewParts(
-                name=view["name"], parts=read_label_png(ws.object_file(object_id, seg["parts"])),
-                rgb=read_rgb(ws.object_file(object_id, view["image"])), depth=depth,
+                name=view["name"], parts=parts, rgb=rgb, depth=depth,
                 K=np.asarray(view["K"], np.float64) if view.get("K") else None,
                 c2w=np.asarray(view["c2w"], np.float64) if view.get("c2w") else None))
         return views

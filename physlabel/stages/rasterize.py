@@ -223,6 +223,8 @@ def plan_shards(ws: Workspace, config: RasterizeConfig) -> tuple[dict[str, Any],
             if not usable_label_count(ws, object_id, source):
                 raise ItemError(f"{NO_USABLE_LABEL} ({source}: no part has an accepted answer)")
             record = ws.object_record(object_id)
+            if record.get("split") not in by_split:
+                raise ItemError(f"object.json's split {record.get('split')!r} is not one of {', '.join(SPLITS)}")
         except ItemError as exc:
             excluded[object_id] = str(exc)
             continue

@@ -35,12 +35,19 @@ log = logging.getLogger(__name__)
 FORMAT = "physlabel-physvggt/1"
 
 
+def _load_safetensors(path: Path) -> dict[str, torch.Tensor]:
+    try:
+        return load_file(str(path))
+    except Exception as exc:  # safetensors' own SafetensorError on a cut-off or foreign file
+        raise UserError(f"{path} cannot be read ({type(exc).__name__}: {exc}); retrain or restore the file") from None
+
+
 def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     """safetensors or a torch pickle read with weights_only=True (never arbitrary objects)."""
     if not path.is_file():
         raise UserError(f"weights file not found: {path}")
     if path.suffix == ".safetensors":
-        return load_file(str(path))
+        return _load_safetensors(path)
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
     except RuntimeError:  # old non-zip format cannot be memory-mapped
@@ -96,7 +103,12 @@ def read_run_config(run_dir: str | Path) -> dict[str, Any]:
     path = Path(run_dir) / "config.json"
     if not path.is_file():
         raise UserError(f"not a training run (no config.json): {run_dir}")
-    cfg = json.loads(path.read_text())
+    try:
+        cfg = json.loads(path.read_text())
+    except ValueError as exc:
+        raise UserError(f"{path} is not JSON ({exc}); retrain or restore the file") from None
+    if not isinstance(cfg, dict):
+        raise UserError(f"{path} holds a JSON {type(cfg).__name__}, not a training run's settings")
     if cfg.get("format") != FORMAT:
         raise UserError(f"{path}: unknown checkpoint format {cfg.get('format')!r}")
     return cfg
@@ -147,7 +159,7 @@ def checkpoint_dir(run_dir: str | Path, which: str = "latest") -> Path | None:
 
 def load_training_state(model: PhysVGGT, optimizer: torch.optim.Optimizer | None, ck_dir: Path) -> dict[str, Any]:
     """Restore weights (+ optimizer) from an epoch folder; returns its state.json."""
-    sd = load_file(str(ck_dir / "model.safetensors"))
+    sd = _load_safetensors(ck_dir / "model.safetensors")
     missing, unexpected = model.load_state_dict(sd, strict=False)
     # Only a backbone that was left out on purpose may be missing.
     bad = [k for k in missing if not k.startswith("backbone.")] + list(unexpected)
