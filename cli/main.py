@@ -11,7 +11,7 @@ import logging
 import click
 
 from physlabel import __version__
-from physlabel.errors import UserError
+from physlabel.errors import ItemError, UserError
 
 # (module under physlabel.cli, attribute): one click command each, in --help order.
 COMMANDS = [
@@ -52,6 +52,10 @@ class _Group(click.Group):
             return super().invoke(ctx)
         except UserError as exc:
             raise _OneLineError(str(exc), 2) from None
+        except ItemError as exc:
+            # a whole-workspace command (score, review --export) met a record it cannot read;
+            # the stages record such an item and go on, these name it and stop
+            raise _OneLineError(str(exc), 1) from None
         except OSError as exc:
             # Disk full, read-only workspace, permission denied: finished work stays intact.
             where = f" ({exc.filename})" if exc.filename else ""

@@ -81,7 +81,7 @@ def _source_labels(ws: Workspace, object_id: str, source: str) -> dict[tuple[str
         return _read_labels(ws, object_id, source)
     except (KeyError, TypeError, ValueError, AttributeError) as exc:  # a record edited by hand, or cut off
         what = {"gt": "object.json's ground truth", "refined": "refine.json's labels", "raw": "query.json's answers"}
-        raise ItemError(f"{what[source]} cannot be read ({type(exc).__name__}: {exc}); "
+        raise ItemError(f"objects/{object_id}/{what[source]} cannot be read ({type(exc).__name__}: {exc}); "
                         "redo that stage with --force") from None
 
 

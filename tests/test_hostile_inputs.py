@@ -698,3 +698,13 @@ def test_a_part_map_of_another_size_fails_its_view_in_query_and_its_object_in_re
     report = run_stage(ws, RefineStage(backend="mock"), progress=False)
     assert report.counts["failed"] == 1 and report.counts["done"] == 1
     assert "view 000: its part map is 30x40" in ws.failures("refine")["obj00"]
+
+
+def test_score_on_a_hand_edited_record_is_one_line_naming_it(tmp_path, cli_run):
+    ws = _labelled(tmp_path)
+    record = ws.read_record("query", "obj01")
+    record["answers"][0]["shore_max"] = "high"
+    ws.write_record("query", "obj01", record)
+    result = cli_run("score", ws.root, ok=False)
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert "objects/obj01/query.json's answers cannot be read" in result.output
