@@ -68,16 +68,21 @@ def write_beside(folder: Path, stem: str, suffix: str, data: bytes) -> str:
     leaves both intact). Returns the name written; `prune_unnamed` removes the files no
     record names any more once the new record is in. The same bytes get the same name, so
     a redo that changes nothing writes the same record."""
-    name = stem + suffix
-    try:
-        same = (folder / name).read_bytes() == data
-    except FileNotFoundError:
-        same = None
-    if same is False:
-        name = f"{stem}.{hashlib.sha1(data).hexdigest()[:12]}{suffix}"
-    if same is not True:
-        atomic_write_bytes(folder / name, data)
+    plain, digested = stem + suffix, f"{stem}.{hashlib.sha1(data).hexdigest()[:12]}{suffix}"
+    held = {name: _bytes_or_none(folder / name) for name in (plain, digested)}
+    for name in (plain, digested):  # already there (an unchanged redo after a changed one)
+        if held[name] == data:
+            return name
+    name = plain if held[plain] is None else digested
+    atomic_write_bytes(folder / name, data)
     return name
+
+
+def _bytes_or_none(path: Path) -> bytes | None:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        return None
 
 
 def prune_unnamed(folder: Path, named: set[str], ours: Callable[[str], bool] = lambda name: True) -> None:

@@ -18,15 +18,20 @@ _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # mallopt parameters, glibc's mal
 MMAP_THRESHOLD = 32 << 20  # blocks up to this come from the heap (glibc's own ceiling for its dynamic threshold)
 TRIM_THRESHOLD = 64 << 20  # free memory kept at the heap's top before it is given back
 
-_done = False
+_taken: bool | None = None  # None: not tried yet in this process
 
 
 def keep_freed_buffers() -> bool:
-    """Set the two thresholds once per process; True when glibc took them (False on other
-    C libraries, which have no mallopt or other defaults, and where nothing changes)."""
-    global _done
-    if _done:
-        return True
+    """Set the two thresholds, trying once per process (finding the C library can start a
+    subprocess); True when glibc took them (False on other C libraries, which have no
+    mallopt or other defaults, and where nothing changes)."""
+    global _taken
+    if _taken is None:
+        _taken = _set_thresholds()
+    return _taken
+
+
+def _set_thresholds() -> bool:
     if not sys.platform.startswith("linux"):
         return False
     try:
@@ -35,5 +40,4 @@ def keep_freed_buffers() -> bool:
     except (OSError, AttributeError):  # musl has no mallopt
         return False
     mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
-    _done = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
-    return _done
+    return bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))

@@ -7,10 +7,13 @@ from __future__ import annotations
 
 import re
 from typing import Iterable
+from urllib.parse import urlsplit, urlunsplit
 
 MASK = "***"
-# scheme://user:password@ up to the host; a raw '@' in the password is taken in (greedy)
-_URL_CREDENTIALS = re.compile(r"\b([A-Za-z][A-Za-z0-9+.-]*://)[^/?#\s\"'<>,;]+@")
+# scheme://user:password@ up to the host: the characters RFC 3986 allows in userinfo
+# (unreserved, %-escapes, sub-delims, ':'), and a raw '@' in the password (greedy, up to the
+# last '@' before anything else)
+_URL_CREDENTIALS = re.compile(r"\b([A-Za-z][A-Za-z0-9+.-]*://)[\w.~%!$&'()*+,;=:@-]+@")
 
 
 def redact(text: str, secrets: Iterable[str | None] = ()) -> str:
@@ -21,3 +24,12 @@ def redact(text: str, secrets: Iterable[str | None] = ()) -> str:
     for secret in sorted({s for s in secrets if s}, key=len, reverse=True):  # longest first: no partial leftovers
         text = text.replace(secret, MASK)
     return text
+
+
+def redact_url(url: str) -> str:
+    """A URL fit to show: its user:password as the URL parser reads it (whatever characters
+    it holds) replaced by the mask."""
+    parts = urlsplit(url)
+    if "@" not in parts.netloc:
+        return redact(url)
+    return urlunsplit(parts._replace(netloc=f"{MASK}@{parts.netloc.rpartition('@')[2]}"))

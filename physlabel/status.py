@@ -59,6 +59,8 @@ def _object_stage_state(ws: Workspace, stage: str, object_id: str, last: dict[st
         if up_state != DONE:
             return BLOCKED, f"by {upstream} ({up_state})"
         return PENDING, ""
+    if failure and failure["reason"] == record.get("incomplete"):  # the record's own note (run_item)
+        failure = None
     if failure:  # the last try failed: that comes first, whatever the kept result is
         return FAILED, f"{failure['reason']} (the earlier result is kept" + (f"; it is stale: {outdated})" if outdated else ")")
     if outdated:

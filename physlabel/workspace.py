@@ -231,8 +231,14 @@ class Workspace:
         return _read_summary(self.root / "reports" / f"{stage}.json")
 
     def iter_records(self, stage: str) -> Iterator[tuple[str, dict[str, Any]]]:
+        """(object id, record) of every object with a readable `stage` record: the stage
+        summaries read them all, and an unreadable one is that object's failure, shown by
+        `status`, not a reason to lose the summary."""
         for object_id in self.object_ids():
-            record = self.read_record(stage, object_id)
+            try:
+                record = self.read_record(stage, object_id)
+            except ItemError:
+                continue
             if record is not None:
                 yield object_id, record
 

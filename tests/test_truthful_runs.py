@@ -483,3 +483,52 @@ def test_a_reingest_killed_midway_leaves_the_record_in_force_with_its_own_files(
         ingest(tmp_path / "src", tmp_path / "ws", force=True, progress=False)
     assert ws.object_record("obj00") == before
     assert {name: ws.object_file("obj00", name).read_bytes() for name in kept} == kept
+
+
+def test_an_incomplete_record_shows_incomplete_and_a_failure_that_is_over_clears(tmp_path, monkeypatch):
+    ws = _ws(tmp_path)
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    real = RefineStage.process
+    monkeypatch.setattr(RefineStage, "process", lambda self, ws_, o: {**real(self, ws_, o), "incomplete": "composite call timed out"})
+    run_stage(ws, RefineStage(backend="mock"), progress=False)
+    assert set(_stages(ws)["refine"]["details"]["incomplete"]) == {"obj00", "obj01"}
+    # a failure whose cause is gone: the next run finds the record current and says so
+    segment = ws.record_path("segment", "obj00")
+    good = segment.read_bytes()
+    segment.write_bytes(good[:30])
+    run_stage(ws, QueryStage(backend="mock"), force=True, progress=False)
+    assert "obj00" in _stages(ws)["query"]["failures"]
+    segment.write_bytes(good)
+    assert run_stage(ws, QueryStage(backend="mock"), progress=False).counts["skipped"] == 2
+    assert _stages(ws)["query"]["failures"] == {}
+
+
+def test_an_unchanged_redo_after_a_changed_one_writes_the_same_record(tmp_path):
+    from physlabel.segment.classical import ClassicalConfig
+    from physlabel.segment.stage import SegmentConfig, segment
+
+    ws = _ws(tmp_path, n=1, views=2, segmented=False)
+    segment(ws, progress=False)
+    other = SegmentConfig(classical=ClassicalConfig(superpixels=60, threshold=40.0, no_depth_threshold=40.0))
+    segment(ws, other, progress=False)
+    changed = ws.record_path("segment", "obj00").read_bytes()
+    segment(ws, other, force=True, progress=False)
+    assert ws.record_path("segment", "obj00").read_bytes() == changed  # downstream stays current
+    ingest(tmp_path / "src", tmp_path / "ws", force=True, progress=False)
+    before = ws.record_path("ingest", "obj00").read_bytes()
+    _invert_source_image(tmp_path, "obj00")
+    ingest(tmp_path / "src", tmp_path / "ws", force=True, progress=False)
+    inverted = ws.record_path("ingest", "obj00").read_bytes()
+    assert inverted != before
+    ingest(tmp_path / "src", tmp_path / "ws", force=True, progress=False)
+    assert ws.record_path("ingest", "obj00").read_bytes() == inverted
+
+
+def test_a_stage_summary_reads_past_an_unreadable_record(tmp_path):
+    from physlabel.query.stage import query_report
+
+    ws = _ws(tmp_path)
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    kept = len(ws.read_record("query", "obj00")["answers"])
+    ws.record_path("query", "obj01").write_text("{")  # cut off
+    assert sum(query_report(ws)["answers"].values()) == kept

@@ -35,7 +35,7 @@ def _http(stage, ws, url, *extra):
 
 def _files_holding(root: Path, secret: str) -> list[str]:
     return [str(p.relative_to(root)) for p in root.rglob("*")
-            if p.is_file() and p.suffix != ".sqlite" and secret.encode() in p.read_bytes()]
+            if p.is_file() and secret.encode() in p.read_bytes()]  # the call cache included
 
 
 # --- the setup's failures stop the stage, the objects stay to do -------------------------
@@ -138,7 +138,7 @@ def test_a_finished_run_stores_no_url_credentials(tmp_path, cli_run):
 
 
 def test_redact_masks_url_credentials_and_secrets_and_leaves_the_rest():
-    from physlabel.redact import redact
+    from physlabel.redact import redact, redact_url
 
     assert redact("at http://bob:pw@host:8000/v1 now") == "at http://***@host:8000/v1 now"
     assert redact("https://tok@h/x?a=b@c") == "https://***@h/x?a=b@c"  # an '@' past the host is no credential
@@ -146,6 +146,9 @@ def test_redact_masks_url_credentials_and_secrets_and_leaves_the_rest():
     assert redact('{"url":"http://u:p@h:1","to":"a@b"}') == '{"url":"http://***@h:1","to":"a@b"}'
     assert redact("Bearer sk-1 and sk-1x", ["sk-1", "sk-1x", None]) == "Bearer *** and ***"
     assert redact("http://127.0.0.1:8000 me@example.org") == "http://127.0.0.1:8000 me@example.org"
+    for password in ("pa;ss", "a,b", "it's", "x=y&z"):  # sub-delims RFC 3986 allows unescaped
+        assert redact(f"at http://bob:{password}@host:8000/v1") == "at http://***@host:8000/v1"
+        assert redact_url(f"http://bob:{password}@host:8000/v1") == "http://***@host:8000/v1"
 
 
 def test_a_key_is_masked_before_a_long_message_is_cut():

@@ -129,6 +129,7 @@ class ObjectWork:
             current = None
         if (current is not None and not self.force and current.get("upstream") == upstream_fp
                 and current.get("config_fingerprint") == self.config_fp and not current.get("incomplete")):
+            ws.clear_failure(stage.name, object_id)  # current now: an earlier failure (its upstream unreadable) is over
             return Outcome(SKIPPED)
         produce = after_cleaning(ws, object_id, lambda: stage.process(ws, object_id))
         outcome, produced = run_item(ws, stage.name, object_id, produce, self._record(upstream_fp))

@@ -34,7 +34,7 @@ from urllib.parse import unquote, urlsplit
 import json
 
 from physlabel.errors import ServiceUnavailable, UserError
-from physlabel.redact import redact
+from physlabel.redact import redact, redact_url
 from physlabel.vlm.base import Completion, VLMError, VLMRequest, image_b64, turns
 from physlabel.vlm.constrain import compact_regex, gbnf, token_budget
 from physlabel.vlm.transport import ConnectionRefused, Transport, TransportError, TransportTimeout
@@ -97,7 +97,7 @@ class HttpBackend:
             raise UserError("--model is required with --backend http (the server's model name)")
         base = url.rstrip("/")
         self.base_url = base[:-3] if base.endswith("/v1") else base  # with any user:password: requests only
-        self.shown_url = redact(self.base_url)  # what messages name
+        self.shown_url = redact_url(self.base_url)  # what messages name
         self._basic = basic_credentials(self.base_url)  # once: the header is built for every request
         self.model, self.dialect = model, dialect
         self.concurrency = max(1, int(concurrency))
