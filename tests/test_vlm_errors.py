@@ -49,12 +49,20 @@ def test_a_refused_key_stops_query_with_one_line_and_the_objects_stay_to_do(tmp_
         asked = len(server.requests)
     assert result.exit_code == 2 and "Traceback" not in result.output
     assert f"refused the request (HTTP {status}" in result.output and "$PHYSLABEL_API_KEY" in result.output
-    assert asked == 4  # the first object's 4 parts; nothing after it was asked
+    assert asked == 1  # the first call; every call queued after it failed at once, unasked
     st = workspace_status(ws)["stages"]["query"]
     assert st["done"] == 0 and st["failed"] == 0  # not recorded as bad input
     with FakeVLMServer() as server:  # the key is fixed: the next run does them all
         cli_run(*_http("query", ws, server.url))
     assert workspace_status(ws)["stages"]["query"]["done"] == 3
+
+
+def test_with_several_calls_in_flight_a_refused_key_is_asked_at_most_once_per_slot(tmp_path, cli_run):
+    ws = _ws(tmp_path, n=4)
+    with FakeVLMServer(faults=lambda i: "401") as server:
+        result = cli_run(*_http("query", ws, server.url, "--concurrency", "2"), ok=False)  # the last one counts
+        asked = len(server.requests)
+    assert result.exit_code == 2 and 1 <= asked <= 2  # of 16 parts (4 an object): those in flight at the first 401
 
 
 def test_a_missing_model_or_endpoint_stops_the_stage_naming_the_options(tmp_path, cli_run):

@@ -35,7 +35,7 @@ import json
 
 from physlabel.errors import ServiceUnavailable, UserError
 from physlabel.redact import redact, redact_url
-from physlabel.vlm.base import Completion, VLMError, VLMRequest, image_b64, turns
+from physlabel.vlm.base import SETUP_KINDS, Completion, VLMError, VLMRequest, image_b64, turns
 from physlabel.vlm.constrain import compact_regex, gbnf, token_budget
 from physlabel.vlm.transport import ConnectionRefused, Transport, TransportError, TransportTimeout
 
@@ -109,6 +109,9 @@ class HttpBackend:
         self._http = Transport(connect_timeout=connect_timeout, read_timeout=read_timeout)
         self._http_lock = threading.Lock()
         self._refusals = 0  # consecutive calls that ended refused (no server listening)
+        # the first answer that said the setup is wrong (key refused, no such model): the calls
+        # still queued fail with it at once instead of each asking the server again
+        self._setup_failure: VLMError | None = None
         self._vllm_legacy: bool | None = None  # vLLM before 0.10.2 knows guided_regex only
         self._image_token = f"@physlabel-image-{uuid.uuid4().hex}-"  # stands for an image in the JSON body
         self._image_slot = re.compile(re.escape(self._image_token) + r"(\d+)@")
@@ -157,7 +160,7 @@ class HttpBackend:
 
     def __getstate__(self):  # connections and locks are rebuilt in the receiving process
         state = dict(self.__dict__)
-        state.update(_http_lock=None,
+        state.update(_http_lock=None, _setup_failure=None,
                      _limiter=RateLimiter(1.0 / self._limiter.interval if self._limiter.interval else None))
         return state
 
@@ -289,6 +292,9 @@ class HttpBackend:
 
     # --- the call with retries ------------------------------------------------------------
     def complete(self, request: VLMRequest) -> Completion:
+        if self._setup_failure is not None:
+            failed = self._setup_failure
+            raise VLMError(failed.kind, str(failed), 0)
         url, body = self._endpoint_and_body(request)
         start = time.perf_counter()
         last_kind, last_msg = "connection", ""
@@ -304,7 +310,10 @@ class HttpBackend:
                 elif status >= 500:
                     last_kind, last_msg = "http_5xx", f"server error (HTTP {status}{self._server_message(resp.data)})"
                 elif status >= 400:
-                    raise self._refused(status, resp.data, url, attempt)
+                    refused = self._refused(status, resp.data, url, attempt)
+                    if refused.kind in SETUP_KINDS:
+                        self._setup_failure = refused
+                    raise refused
                 else:
                     try:
                         text, usage, finish = self._parse(json.loads(resp.data))
