@@ -89,6 +89,11 @@ def _outdated(ws: Workspace, stage: str, object_id: str, record: dict[str, Any],
 
 
 def workspace_status(ws: Workspace) -> dict[str, Any]:
+    with ws.snapshot():  # each record file read once, however many chains pass through it
+        return _workspace_status(ws)
+
+
+def _workspace_status(ws: Workspace) -> dict[str, Any]:
     ids = ws.object_ids()
     states: dict[str, dict[str, tuple[str, str]]] = {}
     stages: dict[str, Any] = {}

@@ -17,7 +17,10 @@ Layout details: docs/workspace.md.
 """
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
+import json
 import os
 import re
 import time
@@ -98,7 +101,13 @@ class Workspace:
 
     # --- objects -------------------------------------------------------------------------
     def object_dir(self, object_id: str) -> Path:
-        return self.root / "objects" / check_id("object id", object_id)
+        snapshot = self.__dict__.get("_snapshot")
+        if snapshot is None:
+            return self.root / "objects" / check_id("object id", object_id)
+        key = ("dir", object_id)
+        if key not in snapshot:
+            snapshot[key] = self.root / "objects" / check_id("object id", object_id)
+        return snapshot[key]
 
     def object_ids(self) -> list[str]:
         """Ingested objects, sorted (the order every stage and the shard plan use)."""
@@ -113,16 +122,49 @@ class Workspace:
     def _read_record_file(self, path: Path) -> dict[str, Any]:
         """A record's content. One that is not a JSON object (cut off when a disk filled,
         edited by hand) is an ItemError naming the file: that object fails, the others go on."""
-        rel = path.relative_to(self.root) if path.is_relative_to(self.root) else path
+        snapshot = self.__dict__.get("_snapshot")
+        if snapshot is not None and ("json", path) in snapshot:
+            return snapshot[("json", path)]
+        data = self._record_bytes(path)
+        if data is None:
+            raise FileNotFoundError(errno.ENOENT, "no such record", str(path))
         try:
-            record = read_json(path)
+            record = json.loads(data)
         except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
-            raise ItemError(f"{rel} is unreadable ({getattr(exc, 'msg', None) or exc.__class__.__name__}); "
-                            "redo the stage that wrote it with --force") from None
-        if not isinstance(record, dict):
-            raise ItemError(f"{rel} is unreadable (a JSON {type(record).__name__}, not an object); "
-                            "redo the stage that wrote it with --force")
-        return record
+            why = getattr(exc, "msg", None) or exc.__class__.__name__
+        else:
+            if isinstance(record, dict):
+                if snapshot is not None:
+                    snapshot[("json", path)] = record
+                return record
+            why = f"a JSON {type(record).__name__}, not an object"
+        rel = path.relative_to(self.root) if path.is_relative_to(self.root) else path
+        raise ItemError(f"{rel} is unreadable ({why}); redo the stage that wrote it with --force")
+
+    def _record_bytes(self, path: Path) -> bytes | None:
+        """A record file's bytes, None when there is none; once per file inside `snapshot()`."""
+        snapshot = self.__dict__.get("_snapshot")
+        if snapshot is not None and path in snapshot:
+            return snapshot[path]
+        try:
+            data = path.read_bytes()
+        except (FileNotFoundError, IsADirectoryError):
+            data = None
+        if snapshot is not None:
+            snapshot[path] = data
+        return data
+
+    @contextlib.contextmanager
+    def snapshot(self) -> Iterator["Workspace"]:
+        """Read and parse each record file once while inside (`status` reads every object's
+        records along every stage's chain; without it a record was read up to six times).
+        Only for readers, who must not change the records they get: nothing written inside
+        is seen."""
+        self.__dict__["_snapshot"] = {}  # frozen dataclass: beside its fields, as cached_property does
+        try:
+            yield self
+        finally:
+            self.__dict__.pop("_snapshot", None)
 
     @cached_property
     def resolved_root(self) -> str:
@@ -145,7 +187,7 @@ class Workspace:
 
     def read_record(self, stage: str, object_id: str) -> dict[str, Any] | None:
         path = self.record_path(stage, object_id)
-        return self._read_record_file(path) if path.is_file() else None
+        return self._read_record_file(path) if self._record_bytes(path) is not None else None
 
     def write_record(self, stage: str, object_id: str, record: dict[str, Any]) -> None:
         atomic_write_json(self.record_path(stage, object_id), record)
@@ -153,10 +195,8 @@ class Workspace:
 
     def record_fingerprint(self, stage: str, object_id: str) -> str | None:
         """Hash of a stage record's bytes; downstream records store it to detect staleness."""
-        path = self.record_path(stage, object_id)
-        if not path.is_file():
-            return None
-        return hashlib.sha1(path.read_bytes()).hexdigest()[:16]
+        data = self._record_bytes(self.record_path(stage, object_id))
+        return None if data is None else hashlib.sha1(data).hexdigest()[:16]
 
     def remove_record(self, stage: str, object_id: str) -> None:
         self.record_path(stage, object_id).unlink(missing_ok=True)

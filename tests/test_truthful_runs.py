@@ -532,3 +532,23 @@ def test_a_stage_summary_reads_past_an_unreadable_record(tmp_path):
     kept = len(ws.read_record("query", "obj00")["answers"])
     ws.record_path("query", "obj01").write_text("{")  # cut off
     assert sum(query_report(ws)["answers"].values()) == kept
+
+
+def test_status_reads_each_record_file_once(tmp_path, monkeypatch):
+    import collections
+
+    ws = _ws(tmp_path, n=3)
+    run_stage(ws, QueryStage(backend="mock"), progress=False)
+    run_stage(ws, RefineStage(backend="mock"), progress=False)
+    reads = collections.Counter()
+    real = Path.read_bytes
+
+    def counted(path):
+        if path.suffix == ".json" and path.parent.parent.name == "objects":
+            reads[path.name, path.parent.name] += 1
+        return real(path)
+
+    monkeypatch.setattr(Path, "read_bytes", counted)
+    status = workspace_status(ws)
+    assert status["stages"]["refine"]["done"] == 3
+    assert reads and max(reads.values()) == 1
