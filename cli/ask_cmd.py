@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from physlabel.cli.common import json_option, quiet_option
+from physlabel.cli.common import FiniteFloatRange, json_option, quiet_option
 from physlabel.cli.predict_cmd import _fail_if, preprocess_option
 from physlabel.cli.vlm_options import backend_options, pop_vlm_options, vlm_options
 
@@ -25,7 +25,7 @@ def _shared_options(f):
                      help="SAM2 weights: a local folder or a hub id already in the local cache (never downloaded)."),
         click.option("--cache", "cache_dir", default=None, type=click.Path(file_okay=False),
                      help="Folder of the model-call cache [OUT/cache]."),
-        click.option("--mock-invent", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+        click.option("--mock-invent", type=FiniteFloatRange(0, 1), default=0.0, show_default=True,
                      help="mock: probability that an answer states a mass the table does not have."),
         vlm_options, json_option(), quiet_option,
     ]

@@ -2,9 +2,22 @@
 and names them the same way."""
 from __future__ import annotations
 
+import math
+
 import click
 
 from physlabel.stages.report import StageReport
+
+class FiniteFloatRange(click.FloatRange):
+    """click's FloatRange, refusing nan and inf too (they pass its comparisons, and a NaN
+    learning rate or threshold only fails deep inside a run, or in the JSON it writes)."""
+
+    def convert(self, value, param, ctx):
+        rv = super().convert(value, param, ctx)
+        if not math.isfinite(rv):
+            self.fail(f"{value!r} is not a finite number.", param, ctx)
+        return rv
+
 
 force_option = click.option("--force", is_flag=True, help="Redo objects that are already finished.")
 workers_option = click.option("--workers", type=click.IntRange(1), default=1, show_default=True,

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import click
 
-from physlabel.cli.common import quiet_option
+from physlabel.cli.common import FiniteFloatRange, quiet_option
 
 
 @click.command("demo")
@@ -11,10 +11,10 @@ from physlabel.cli.common import quiet_option
 @click.option("--objects", type=click.IntRange(2), default=24, show_default=True)
 @click.option("--views", type=click.IntRange(1), default=8, show_default=True)
 @click.option("--size", type=click.IntRange(32), default=256, show_default=True, help="Image side of the synthetic views.")
-@click.option("--noise", type=click.FloatRange(0, 1), default=0.3, show_default=True, help="Mock VLM's wrong-material rate.")
+@click.option("--noise", type=FiniteFloatRange(0, 1), default=0.3, show_default=True, help="Mock VLM's wrong-material rate.")
 @click.option("--epochs", type=click.IntRange(1), default=6, show_default=True)
 @click.option("--crop", type=click.IntRange(14), default=112, show_default=True, help="Training resolution (multiple of 14).")
-@click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None,
+@click.option("--lr", type=FiniteFloatRange(min=0, min_open=True), default=None,
               help="Training learning rate [the demo's default].")
 @click.option("--seed", type=click.IntRange(0), default=0, show_default=True)
 @quiet_option

@@ -15,15 +15,16 @@ from typing import Any
 
 import click
 
+from physlabel.cli.common import FiniteFloatRange
 from physlabel.errors import UserError
 
 EXECUTORS = ("local", "ray")
 
 
 def executor_options(f):
-    f = click.option("--gpus-per-worker", type=click.FloatRange(0), default=None, metavar="N",
+    f = click.option("--gpus-per-worker", type=FiniteFloatRange(0), default=None, metavar="N",
                      help="ray: GPUs reserved for each worker actor (fractions share a GPU) [default: 0].")(f)
-    f = click.option("--cpus-per-worker", type=click.FloatRange(0, min_open=True), default=None, metavar="N",
+    f = click.option("--cpus-per-worker", type=FiniteFloatRange(0, min_open=True), default=None, metavar="N",
                      help="ray: CPUs reserved for each worker actor [default: 1].")(f)
     f = click.option("--ray-address", default=None, metavar="ADDRESS",
                      help="ray: cluster to join (HEAD:6379, 'auto' = the cluster this node is part of, "

@@ -10,14 +10,14 @@ from physlabel.stages.runner import run_stage
 from physlabel.workspace import Workspace
 
 from physlabel.cli.executor_options import executor_kwargs, executor_options
-from physlabel.cli.common import finish, force_option, quiet_option, workers_option
+from physlabel.cli.common import FiniteFloatRange, finish, force_option, quiet_option, workers_option
 from physlabel.cli.vlm_options import backend_options, pop_vlm_options, vlm_options
 
 
 @click.command("query")
 @click.argument("ws", type=click.Path(file_okay=False))
 @vlm_options
-@click.option("--min-confidence", type=click.FloatRange(0, 1), default=0.5, show_default=True,
+@click.option("--min-confidence", type=FiniteFloatRange(0, 1), default=0.5, show_default=True,
               help="Answers below this confidence are kept as low_confidence and not used downstream.")
 @click.option("--panel-size", type=click.IntRange(32), default=336, show_default=True, help="Pixels per panel side.")
 @click.option("--panel-format", type=click.Choice(["jpeg", "png"]), default="jpeg", show_default=True)

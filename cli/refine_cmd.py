@@ -8,14 +8,14 @@ from physlabel.stages.runner import run_stage
 from physlabel.workspace import Workspace
 
 from physlabel.cli.executor_options import executor_kwargs, executor_options
-from physlabel.cli.common import finish, force_option, quiet_option, workers_option
+from physlabel.cli.common import FiniteFloatRange, finish, force_option, quiet_option, workers_option
 from physlabel.cli.vlm_options import backend_options, pop_vlm_options, vlm_options
 
 
 @click.command("refine")
 @click.argument("ws", type=click.Path(file_okay=False))
 @vlm_options
-@click.option("--refine-noise", type=click.FloatRange(0, 1), default=0.05, show_default=True,
+@click.option("--refine-noise", type=FiniteFloatRange(0, 1), default=0.05, show_default=True,
               help="mock: probability that the composite misses a wrong label.")
 @click.option("--tile-size", type=click.IntRange(64), default=320, show_default=True, help="Pixels per view tile.")
 @click.option("--no-composite", is_flag=True, help="Skip the composite call: correspondence and vote only.")

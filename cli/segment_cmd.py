@@ -4,7 +4,7 @@ from __future__ import annotations
 import click
 
 from physlabel.cli.executor_options import executor_kwargs, executor_options
-from physlabel.cli.common import device_option, finish, force_option, quiet_option, workers_option
+from physlabel.cli.common import FiniteFloatRange, device_option, finish, force_option, quiet_option, workers_option
 
 
 @click.command("segment")
@@ -16,18 +16,18 @@ from physlabel.cli.common import device_option, finish, force_option, quiet_opti
                    "(never downloaded).")
 @click.option("--points-per-side", type=click.IntRange(1), default=32, show_default=True, help="sam2: point grid per side.")
 @click.option("--points-per-batch", type=click.IntRange(1), default=64, show_default=True, help="sam2: prompts per forward pass.")
-@click.option("--iou-thresh", type=click.FloatRange(0, 1), default=0.88, show_default=True, help="sam2: predicted-IoU threshold.")
-@click.option("--stability-thresh", type=click.FloatRange(0, 1), default=0.95, show_default=True, help="sam2: stability-score threshold.")
+@click.option("--iou-thresh", type=FiniteFloatRange(0, 1), default=0.88, show_default=True, help="sam2: predicted-IoU threshold.")
+@click.option("--stability-thresh", type=FiniteFloatRange(0, 1), default=0.95, show_default=True, help="sam2: stability-score threshold.")
 @device_option(help="sam2: torch device (auto = cuda when present).")
 @click.option("--superpixels", type=click.IntRange(4), default=800, show_default=True, help="classical: watershed seeds per view.")
-@click.option("--merge-threshold", type=click.FloatRange(0), default=None,
+@click.option("--merge-threshold", type=FiniteFloatRange(0), default=None,
               help="classical: merge cost (about a Lab distance) where merging stops; higher = fewer parts "
                    "[18 with depth, 12 without].")
 @click.option("--no-depth", is_flag=True, help="classical: ignore depth maps.")
-@click.option("--min-part-area", type=click.FloatRange(0, 1), default=None,
+@click.option("--min-part-area", type=FiniteFloatRange(0, 1), default=None,
               help="Parts smaller than this fraction of the foreground are absorbed by neighbours "
                    "[0.001 for classical, 0.004 for sam2].")
-@click.option("--strip-width", type=click.FloatRange(0, 1), default=None,
+@click.option("--strip-width", type=FiniteFloatRange(0, 1), default=None,
               help="Parts under 2 % of the foreground, at most this fraction of the view's longer side wide "
                    "on average and lying mostly against other parts (blended pixels along an edge) join a "
                    "neighbour; 0 = off [0.008 for classical, 0 for sam2].")

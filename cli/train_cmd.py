@@ -5,7 +5,7 @@ from typing import Any
 
 import click
 
-from physlabel.cli.common import device_option, quiet_option
+from physlabel.cli.common import FiniteFloatRange, device_option, quiet_option
 
 from physlabel.errors import UserError
 from physlabel.training.config import LIMITS
@@ -19,9 +19,9 @@ def _int(name: str) -> click.IntRange:
     return click.IntRange(lo, hi, min_open=open_lo)
 
 
-def _float(name: str) -> click.FloatRange:
+def _float(name: str) -> FiniteFloatRange:
     lo, hi, open_lo = LIMITS[name]
-    return click.FloatRange(lo, hi, min_open=open_lo)
+    return FiniteFloatRange(lo, hi, min_open=open_lo)
 
 
 def _weights(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[float, ...] | None:
@@ -54,7 +54,8 @@ def _crop(ctx: click.Context, param: click.Parameter, value: int | None) -> int 
 @click.option("--print-params", is_flag=True, help="Print parameter counts per module (built on the meta device) and exit.")
 @click.option("--epochs", type=_int("epochs"), help="Epochs [8].")
 @click.option("--batch-size", type=_int("batch_size"),
-              help="Samples per step and process: images, or view sets with --views-per-sample [4].")
+              help="Samples per step and process: images, or view sets with --views-per-sample; at least 2 "
+                   "(the mass head's batch norm) [4].")
 @click.option("--views-per-sample", type=_int("views_per_sample"),
               help="Views of one object that pass the backbone together (fixed sets per object and seed; "
                    "validation and prediction stay single-view) [1].")

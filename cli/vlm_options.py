@@ -5,7 +5,7 @@ from typing import Any
 
 import click
 
-from physlabel.cli.common import device_option
+from physlabel.cli.common import FiniteFloatRange, device_option
 from physlabel.vlm.base import BACKENDS
 from physlabel.vlm.http import DEFAULT_KEY_ENV, DIALECTS
 
@@ -22,15 +22,15 @@ def vlm_options(f):
         click.option("--api-key-env", default=DEFAULT_KEY_ENV, show_default=True,
                      help="http: environment variable holding the API key (never logged or stored)."),
         click.option("--concurrency", type=click.IntRange(1), default=8, show_default=True, help="http: requests in flight."),
-        click.option("--rps", type=click.FloatRange(min=0, min_open=True), default=None, help="http: requests-per-second cap."),
-        click.option("--connect-timeout", type=click.FloatRange(0, min_open=True), default=10.0, show_default=True,
+        click.option("--rps", type=FiniteFloatRange(min=0, min_open=True), default=None, help="http: requests-per-second cap."),
+        click.option("--connect-timeout", type=FiniteFloatRange(0, min_open=True), default=10.0, show_default=True,
                      help="http: seconds."),
-        click.option("--read-timeout", type=click.FloatRange(0, min_open=True), default=120.0, show_default=True,
+        click.option("--read-timeout", type=FiniteFloatRange(0, min_open=True), default=120.0, show_default=True,
                      help="http: seconds."),
         click.option("--max-retries", type=click.IntRange(0), default=4, show_default=True,
                      help="http: retries on connection errors, timeouts, 5xx and 429."),
         device_option(default=None, help="local: torch device (default cuda when present)."),
-        click.option("--noise", type=click.FloatRange(0, 1), default=0.0, show_default=True,
+        click.option("--noise", type=FiniteFloatRange(0, 1), default=0.0, show_default=True,
                      help="mock: probability of a plausible wrong material."),
         click.option("--seed", type=click.IntRange(0), default=0, show_default=True, help="mock: seed."),
     ]

@@ -13,11 +13,13 @@ import html
 import itertools
 import json
 import logging
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from physlabel.errors import UserError
 from physlabel.fsutil import atomic_write_text
 
 log = logging.getLogger(__name__)
@@ -76,12 +78,14 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(), *, echo: Callable[
                                                      preview=True), progress=progress))
     step("rasterize", lambda: rasterize(ws, progress=progress))
     scores = score(ws)
-    if not (run / "checkpoints" / "latest").exists():
-        train_views = sum(len(ws.object_record(o)["views"]) for o in ws.object_ids()
-                          if ws.object_record(o)["split"] == "train")
-        tcfg = TrainConfig(epochs=cfg.epochs, crop=cfg.crop, lr=cfg.lr, batch_size=max(1, min(cfg.batch_size, train_views)),
-                           num_workers=0, progress=progress)
-        step("train", lambda: train(ws_path, run, model_config=CONFIGS["tiny"], train_config=tcfg, report=echo))
+    train_views = sum(len(ws.object_record(o)["views"]) for o in ws.object_ids()
+                      if ws.object_record(o)["split"] == "train")
+    tcfg = TrainConfig(epochs=cfg.epochs, crop=cfg.crop, lr=cfg.lr, batch_size=max(2, min(cfg.batch_size, train_views)),
+                       num_workers=0, progress=progress)
+    done, resume = _earlier_run(run, tcfg)
+    if not done:
+        step("train", lambda: train(ws_path, run, model_config=CONFIGS["tiny"], train_config=tcfg, report=echo,
+                                    resume=resume))
     predictor = Predictor(run, device="cpu")
     split = "test" if any((ws_path / "shards" / "data").glob("test-*.parquet")) else "validation"
     metrics = step("eval", lambda: evaluate_shards(predictor, ws_path, split, progress=progress))
@@ -98,6 +102,31 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(), *, echo: Callable[
                                                        "eval": metrics, "predictions": shown}, indent=2, default=str))
     echo(f"demo: total {sum(timings.values()):.0f} s")
     return report
+
+
+def _earlier_run(run: Path, tcfg: Any) -> tuple[bool, bool]:
+    """(finished, resume) for the training run a rerun finds: finished with these settings
+    (reused), killed before its last epoch (resumed), or made with other settings (removed:
+    the report must describe the model it shows)."""
+    from physlabel.training.checkpoint import checkpoint_dir, read_run_config, read_state_json
+
+    ck = checkpoint_dir(run)
+    if ck is None:
+        shutil.rmtree(run, ignore_errors=True)  # nothing finished in it
+        return False, False
+    try:
+        stored = read_run_config(run)["train"]
+        epoch = read_state_json(ck)["epoch"]
+    except (UserError, ValueError, KeyError, TypeError, OSError):
+        stored, epoch = None, 0
+    wanted = vars(tcfg)
+    same = stored is not None and all(stored.get(k) == wanted[k] for k in ("crop", "lr", "batch_size"))
+    if same and epoch >= tcfg.epochs and stored.get("epochs") == tcfg.epochs:
+        return True, False
+    if same and epoch < tcfg.epochs:
+        return False, True
+    shutil.rmtree(run)  # other settings, or fewer epochs than it has
+    return False, False
 
 
 def _img(path: Path, width: int | None = None) -> str:

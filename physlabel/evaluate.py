@@ -15,11 +15,14 @@ Points file (CSV with a header; paths relative to the file):
     mug.png,130,60,shore,55,D
 `property` is friction or shore; shore values are readings 0-100 on `scale` (A or D) and
 are scored on the 0-200 axis; (x, y) are pixel coordinates of the original image.
+A row that is not a usable point (not a number, NaN or infinite, a reading outside 0-100,
+an unknown property) is listed under `skipped` with its line, like a point outside the image.
 """
 from __future__ import annotations
 
 import collections
 import csv
+import math
 from pathlib import Path
 from typing import Any
 
@@ -115,33 +118,71 @@ def _mean(values: list[float | None]) -> float | None:
     return float(np.mean(vals)) if vals else None
 
 
-def read_points(path: str | Path) -> list[dict[str, Any]]:
+POINT_COLUMNS = ("image", "x", "y", "property", "value")
+
+
+def read_points(path: str | Path) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The points of a measurements file, and its rows that are not usable points, each as
+    {"line", "reason"} (reported with the points skipped later, never dropped unsaid). A file
+    that cannot be read as CSV at all, or lacks a column, is one UserError."""
     path = Path(path)
     try:
         with open(path, newline="", encoding="utf-8") as f:
-            rows = list(csv.DictReader(f))
+            reader = csv.DictReader(f)
+            rows = list(reader)
+            columns = reader.fieldnames or []
     except OSError as exc:
-        raise UserError(f"points file {path}: {exc.strerror}") from None
-    points = []
-    for i, r in enumerate(rows, 2):
+        raise UserError(f"points file {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise UserError(f"points file {path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except csv.Error as exc:
+        raise UserError(f"points file {path}: not a readable CSV ({exc})") from None
+    missing = [c for c in POINT_COLUMNS if c not in columns]
+    if missing:
+        raise UserError(f"points file {path}: no {', '.join(missing)} column (the header needs "
+                        f"{','.join(POINT_COLUMNS)},scale)")
+    points, bad = [], []
+    for line, row in enumerate(rows, 2):
         try:
-            prop = r["property"].strip()
-            value = float(r["value"])
-            if prop == "shore":
-                value = float(hardness_axis(value, (r.get("scale") or "").strip() or "A"))
-            elif prop != "friction":
-                raise ValueError(f"property {prop!r} is not friction or shore")
-            points.append({"image": safe_join(path.parent, r["image"].strip()), "x": int(float(r["x"])),
-                           "y": int(float(r["y"])), "property": prop, "value": value, "line": i})
-        except (KeyError, ValueError, TypeError, ItemError) as exc:
-            raise UserError(f"points file {path}, line {i}: {exc}") from None
-    return points
+            points.append({**_read_point(path, row), "line": line})
+        except (ValueError, TypeError, ItemError) as exc:
+            bad.append({"line": line, "reason": str(exc)})
+    return points, bad
+
+
+def _read_point(path: Path, row: dict[str, Any]) -> dict[str, Any]:
+    """One CSV row as a point; ValueError (or ItemError for the image path) saying what is wrong."""
+    prop = (row["property"] or "").strip()
+    value = _finite(row["value"], "value")
+    if prop == "shore":
+        scale = (row.get("scale") or "").strip() or "A"
+        if not 0 <= value <= 100:  # readings on one scale; the 0-200 axis is ours, not the file's
+            raise ValueError(f"Shore reading {value:g} is not in 0-100")
+        value = float(hardness_axis(value, scale))
+    elif prop != "friction":
+        raise ValueError(f"property {prop!r} is not friction or shore")
+    image = safe_join(path.parent, (row["image"] or "").strip())
+    # floor, not int(): x = -0.5 lies left of pixel 0, not in it
+    return {"image": image, "x": math.floor(_finite(row["x"], "x")), "y": math.floor(_finite(row["y"], "y")),
+            "property": prop, "value": value}
+
+
+def _finite(text: Any, column: str) -> float:
+    """A number from a CSV cell; NaN and infinity are not measurements (NaN would be scored as
+    nothing, and int(inf) overflows)."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise ValueError(f"{column} {text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{column} {text.strip()} is not a finite number")
+    return value
 
 
 def evaluate_points(predictor: Predictor, points_file: str | Path) -> dict[str, Any]:
-    points = read_points(points_file)
+    points, skipped = read_points(points_file)
+    rows = len(points) + len(skipped)
     acc = {"friction": MetricAccumulator(), "shore": MetricAccumulator()}
-    skipped = []
     by_image: dict[Path, list[dict]] = collections.defaultdict(list)
     for p in points:
         by_image[p["image"]].append(p)
@@ -163,7 +204,8 @@ def evaluate_points(predictor: Predictor, points_file: str | Path) -> dict[str, 
                                                              "model sees (--preprocess pad predicts the whole image)"})
                 continue
             acc[p["property"]].add([pred.maps[p["property"]][p["y"], p["x"]]], [p["value"]])
-    return {"points": len(points), "skipped": skipped, **{k: a.result() for k, a in acc.items()},
+    return {"points": rows, "skipped": sorted(skipped, key=lambda s: s["line"]),
+            **{k: a.result() for k, a in acc.items()},
             "aggregation": "plain mean over measured points; shore on the 0-200 axis"}
 
 

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import io
+import stat
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +43,8 @@ def load_image(path: str | Path, *, max_pixels: int = MAX_PIXELS, data: bytes | 
     path = Path(path)
     if data is None:
         try:
+            if not stat.S_ISREG(path.stat().st_mode):  # a FIFO or device would be read forever
+                raise ItemError(f"image {path.name} is not a regular file")
             data = path.read_bytes()
         except FileNotFoundError:
             raise ItemError(f"missing image {path.name}") from None

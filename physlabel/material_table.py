@@ -100,21 +100,30 @@ def load_table(path: str | Path | None = None) -> MaterialTable:
         raise UserError(f"material table {path}: file not found") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise UserError(f"material table {path}: not valid TOML ({exc})") from None
+    except OSError as exc:  # a directory, no permission
+        raise UserError(f"material table {path}: cannot read it ({exc.strerror or exc})") from None
     mode = doc.get("mode", "replace")
     if mode not in ("replace", "extend"):
         raise UserError(f"material table {path}: mode must be 'replace' or 'extend', not {mode!r}")
     if mode == "replace":
         return _parse(doc, str(path))
+    where = str(path)
+    entries = doc.get("materials") or {}
+    if not isinstance(entries, dict):
+        raise UserError(f"material table {where}: materials must be [materials.<name>] tables")
     merged = {name: _raw_entry(m) for name, m in bundled.by_name.items()}
     next_id = max(m.id for m in bundled) + 1
-    for name, entry in (doc.get("materials") or {}).items():
+    for name, entry in entries.items():
+        if not isinstance(entry, dict):  # checked here, before it is merged, as _parse_material says it
+            raise UserError(f"material table {where}: material {name!r}: must be a table")
         entry = dict(entry)
         if "id" not in entry:
             entry["id"] = merged[name]["id"] if name in merged else next_id
+        if _is_int(entry["id"]):  # a bad id is _parse_material's to report
             next_id = max(next_id, entry["id"] + 1)
         merged[name] = entry
-    sources = {**bundled.sources, **(doc.get("sources") or {})}
-    return _parse({"materials": merged, "sources": sources}, str(path))
+    sources = {**bundled.sources, **_check_sources(doc.get("sources"), where)}
+    return _parse({"materials": merged, "sources": sources}, where)
 
 
 def table_to_toml(table: MaterialTable) -> str:
@@ -152,14 +161,32 @@ def _raw_entry(m: Material) -> dict[str, Any]:
 
 def _parse(doc: dict[str, Any], where: str) -> MaterialTable:
     entries = doc.get("materials")
-    if not isinstance(entries, dict) or not entries:
+    if entries is not None and not isinstance(entries, dict):
+        raise UserError(f"material table {where}: materials must be [materials.<name>] tables")
+    if not entries:
         raise UserError(f"material table {where}: no [materials.<name>] entries")
-    sources = doc.get("sources") or {}
+    sources = _check_sources(doc.get("sources"), where)
     materials = [_parse_material(name, entry, where, sources) for name, entry in entries.items()]
     ids = [m.id for m in materials]
     if len(set(ids)) != len(ids):
         raise UserError(f"material table {where}: material ids are not unique ({sorted(ids)})")
     return MaterialTable(materials, sources)
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)  # TOML true is not the id 1
+
+
+def _check_sources(raw: Any, where: str) -> dict[str, str]:
+    """[sources]: key = "citation" lines (absent = none)."""
+    if raw is None:
+        return {}
+    if not isinstance(raw, dict):
+        raise UserError(f"material table {where}: sources must be a [sources] table of key = \"text\" lines")
+    for key, text in raw.items():
+        if not isinstance(text, str):
+            raise UserError(f"material table {where}: sources, {key!r}: must be text, not {type(text).__name__}")
+    return raw
 
 
 def _parse_material(name: str, entry: Any, where: str, sources: dict) -> Material:
@@ -171,7 +198,7 @@ def _parse_material(name: str, entry: Any, where: str, sources: dict) -> Materia
     missing = [f for f in ("id", "e_from", *_PROPERTY_FIELDS, "shore") if f not in entry]
     if missing:
         raise UserError(f"{here}: missing field(s) {', '.join(missing)}")
-    if not isinstance(entry["id"], int) or entry["id"] < 0:
+    if not _is_int(entry["id"]) or entry["id"] < 0:
         raise UserError(f"{here}: id must be a non-negative integer")
     if entry["e_from"] not in E_SOURCES:
         raise UserError(f"{here}: e_from must be one of {E_SOURCES}")
@@ -197,17 +224,24 @@ def _parse_range(raw: Any, here: str, sources: dict) -> ValueRange:
     if missing:
         raise UserError(f"{here}: missing {', '.join(missing)}")
     try:
+        if any(isinstance(raw[k], bool) for k in ("typ", "min", "max")):
+            raise TypeError("a bool is not a number")
         typ, lo, hi = (float(raw[k]) for k in ("typ", "min", "max"))
     except (TypeError, ValueError):
         raise UserError(f"{here}: typ, min and max must be numbers") from None
     if not all(math.isfinite(v) for v in (typ, lo, hi)) or not lo <= typ <= hi:
         raise UserError(f"{here}: needs finite min <= typ <= max (got {lo}, {typ}, {hi})")
-    source = str(raw["source"])
+    source = raw["source"]
+    if not isinstance(source, str):
+        raise UserError(f"{here}: source must be text (a [sources] key or a citation)")
     if not source.strip():
         raise UserError(f"{here}: source is empty")
     if sources and source not in sources and " " not in source:
         raise UserError(f"{here}: source key {source!r} is not listed in [sources]")
-    return ValueRange(typ=typ, min=lo, max=hi, source=source, estimate=bool(raw.get("estimate", False)))
+    estimate = raw.get("estimate", False)
+    if not isinstance(estimate, bool):  # bool("no") is True
+        raise UserError(f"{here}: estimate must be true or false, not {estimate!r}")
+    return ValueRange(typ=typ, min=lo, max=hi, source=source, estimate=estimate)
 
 
 def _check_physical(r: dict[str, ValueRange], here: str) -> None:

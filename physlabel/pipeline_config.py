@@ -41,4 +41,12 @@ def load_pipeline_config(path: str | Path, options_of: dict[str, set[str]]) -> d
                                 f"(options: {', '.join(sorted(known[section]))})")
             if isinstance(value, (dict, list)):
                 raise UserError(f"{path}: [{section}] {key} must be a single value")
-    return doc
+    # as the text a flag would carry, so each value is parsed exactly as that flag's is: click
+    # casts a TOML float to an int option by truncating it (2.9 -> 2) and true to 1
+    return {section: {key: _as_flag_text(value) for key, value in table.items()} for section, table in doc.items()}
+
+
+def _as_flag_text(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return str(value)

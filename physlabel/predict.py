@@ -152,7 +152,7 @@ class Predictor:
                  preprocess: str = "crop"):
         import torch
 
-        from physlabel.training.checkpoint import checkpoint_dir, load_model
+        from physlabel.training.checkpoint import checkpoint_dir, load_model, read_state_json
 
         if not Path(run).is_dir():
             raise UserError(f"checkpoint folder {run} does not exist (train one with `physlabel train`)")
@@ -164,7 +164,7 @@ class Predictor:
                                    "cpu" if device == "auto" else device)
         self.model, self.config, self.norm = load_model(run, self.device, which=which, weights=weights)
         self.side = int(self.config["train"]["crop"])
-        state = json.loads((checkpoint_dir(run, which) / "state.json").read_text())
+        state = read_state_json(checkpoint_dir(run, which))
         self.train_ranges = state.get("train_ranges")
 
     def predict(self, rgbs: list[np.ndarray], masks: list[np.ndarray]) -> list[Prediction]:
@@ -386,10 +386,21 @@ def predict_images(paths: Iterable[str | Path], run: str | Path, out_dir: str | 
         if not chunk:
             continue
         for i, rgb, source, pred in zip(chunk, rgbs, sources, predictor.predict(rgbs, masks)):
-            results[i] = _write_outputs(paths[i], rgb, pred, out_dir / names[i], table, source)
+            broken = _not_finite(pred)
+            results[i] = ({"image": str(paths[i]), "error": broken} if broken else
+                          _write_outputs(paths[i], rgb, pred, out_dir / names[i], table, source))
             bar.update(1)
     bar.close()
     return [r for r in results if r is not None]
+
+
+def _not_finite(pred: Prediction) -> str | None:
+    """Why a prediction cannot be written (NaN or inf in its maps or mass: a checkpoint
+    trained into divergence), or None."""
+    bad = [name for name, m in pred.maps.items() if not np.isfinite(m[pred.mask] if m.shape == pred.mask.shape else m).all()]
+    if not np.isfinite(pred.mass_kg):
+        bad.append("mass_kg")
+    return f"the model's {', '.join(bad)} are not finite numbers (NaN or inf): the checkpoint is broken" if bad else None
 
 
 def load_input(path: Path, preprocess: str = "crop") -> tuple[np.ndarray, np.ndarray, str]:

@@ -174,3 +174,29 @@ def kill_when(cmd: list[str], files: Path, pattern: str, count: int) -> bool:
         time.sleep(0.002)
     proc.wait()
     return proc.returncode == -signal.SIGKILL
+
+
+# A material-table entry of one's own (a cork measured in a lab), for table tests.
+CORK_ENTRY = """
+[materials.cork]
+e_from = "shore"
+density = { typ = 200, min = 120, max = 240, source = "my lab measurement" }
+youngs_modulus = { typ = 2e7, min = 1e7, max = 5e7, source = "my lab measurement" }
+poisson = { typ = 0.1, min = 0.0, max = 0.2, source = "my lab measurement" }
+friction = { typ = 0.6, min = 0.5, max = 0.7, source = "my lab measurement" }
+shore = { scale = "A", typ = 60, min = 40, max = 80, source = "my lab measurement" }
+"""
+
+
+def tiny_run(tmp: Path, *, train_images: int = 8, validation_images: int = 4) -> Path:
+    """A tiny PhysVGGT trained one epoch on synthetic shards: tmp/run."""
+    from physlabel.model.physvggt import CONFIGS
+    from physlabel.training.config import TrainConfig
+    from physlabel.training.loop import train
+    from physlabel.training.synthetic import write_synthetic_shards
+
+    data = write_synthetic_shards(tmp / "data", train=train_images, validation=validation_images, size=42, seed=0)
+    train(data, tmp / "run", model_config=CONFIGS["tiny"],
+          train_config=TrainConfig(epochs=1, crop=42, num_workers=0, batch_size=4, progress=False),
+          report=lambda _: None)
+    return tmp / "run"

@@ -6,24 +6,17 @@ import re
 import cv2
 import numpy as np
 import pytest
+
+import factories as f
 from click.testing import CliRunner
 
 from physlabel.ask.table import show
-from physlabel.model.physvggt import CONFIGS
-from physlabel.training.config import TrainConfig
-from physlabel.training.loop import train
-from physlabel.training.synthetic import write_synthetic_shards
 from physlabel.vlm.fake_server import FakeVLMServer
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("run")
-    data = write_synthetic_shards(tmp / "data", train=8, validation=4, size=42, seed=0)
-    train(data, tmp / "run", model_config=CONFIGS["tiny"],
-          train_config=TrainConfig(epochs=1, crop=42, num_workers=0, batch_size=4, progress=False),
-          report=lambda _: None)
-    return tmp / "run"
+    return f.tiny_run(tmp_path_factory.mktemp("run"))
 
 
 def _image(path, colours, seed=0):

@@ -708,3 +708,37 @@ def test_score_on_a_hand_edited_record_is_one_line_naming_it(tmp_path, cli_run):
     result = cli_run("score", ws.root, ok=False)
     assert result.exit_code == 1 and "Traceback" not in result.output
     assert "objects/obj01/query.json's answers cannot be read" in result.output
+
+
+def test_a_fifo_given_as_an_image_is_refused_without_reading_it(tmp_path):
+    import threading
+
+    from physlabel.errors import ItemError
+    from physlabel.imageio import load_image
+
+    fifo = tmp_path / "view.png"
+    os.mkfifo(fifo)
+
+    def writer():  # so a reader that does open it gets bytes and ends instead of waiting forever
+        with open(fifo, "wb") as f:
+            f.write(b"not an image")
+
+    threading.Thread(target=writer, daemon=True).start()
+    with pytest.raises(ItemError, match="view.png is not a regular file"):
+        load_image(fifo)
+
+
+@pytest.mark.parametrize("version", ["../../../etc/passwd", "/tmp/x", "query_v1/../x", "Query_V1", ""])
+def test_a_prompt_version_is_a_template_name_never_a_path(tmp_path, cli_run, version):
+    ws = f.ingested(tmp_path, 1, views=1)
+    f.segment_record(ws, "obj00")
+    result = cli_run("query", ws.root, "--backend", "mock", "--prompt-version", version, "-q", ok=False)
+    assert result.exit_code == 2 and "is not a template name like query_v1" in result.output
+
+
+def test_a_template_with_a_positional_field_is_one_line(monkeypatch):
+    import physlabel.vlm.prompts as prompts
+
+    monkeypatch.setattr(prompts, "load_template", lambda version: "see {0} and {vocabulary}")
+    with pytest.raises(UserError, match="is not a valid template"):
+        prompts.render("query_v1", vocabulary="wood")

@@ -2,6 +2,8 @@ import json
 
 import pytest
 
+import factories as f
+
 from physlabel.errors import UserError
 from physlabel.material_table import load_table, table_to_toml
 
@@ -27,15 +29,7 @@ def test_round_trip_through_toml(tmp_path):
     assert [vars(m) for m in again] == [vars(m) for m in table]
 
 
-ENTRY = """
-[materials.cork]
-e_from = "shore"
-density = { typ = 200, min = 120, max = 240, source = "my lab measurement" }
-youngs_modulus = { typ = 2e7, min = 1e7, max = 5e7, source = "my lab measurement" }
-poisson = { typ = 0.1, min = 0.0, max = 0.2, source = "my lab measurement" }
-friction = { typ = 0.6, min = 0.5, max = 0.7, source = "my lab measurement" }
-shore = { scale = "A", typ = 60, min = 40, max = 80, source = "my lab measurement" }
-"""
+ENTRY = f.CORK_ENTRY
 
 
 def test_extend_adds_a_material(tmp_path):

@@ -1,5 +1,6 @@
 import base64
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -7,6 +8,8 @@ import cv2
 import numpy as np
 import pytest
 import torch
+
+import factories as f
 
 from physlabel.model.physvggt import CONFIGS
 from physlabel.predict import Predictor, model_input, output_names, pad_to_square, predict_images
@@ -17,13 +20,7 @@ from physlabel.training.synthetic import write_synthetic_shards
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("run")
-    data = write_synthetic_shards(tmp / "data", train=8, validation=4, size=42, seed=0)
-    out = tmp / "run"
-    train(data, out, model_config=CONFIGS["tiny"], train_config=TrainConfig(epochs=1, crop=42, num_workers=0,
-                                                                         batch_size=4, progress=False),
-          report=lambda _: None)
-    return out
+    return f.tiny_run(tmp_path_factory.mktemp("run"))
 
 
 def test_pad_to_square_keeps_the_image():
@@ -195,6 +192,8 @@ def test_predict_exit_status_when_an_input_fails(run, tmp_path, cli_run):
 @pytest.mark.parametrize("damage,needle", [
     ("weights", "model.safetensors cannot be read"),
     ("config", "holds a JSON list, not a training run's settings"),
+    ("config-without-model", "has no model settings"),
+    ("state", "state.json cannot be read"),
 ])
 def test_a_damaged_checkpoint_is_one_line_naming_the_file(run, tmp_path, cli_run, damage, needle):
     copy = tmp_path / "run"
@@ -202,11 +201,37 @@ def test_a_damaged_checkpoint_is_one_line_naming_the_file(run, tmp_path, cli_run
     if damage == "weights":
         weights = next(copy.glob("checkpoints/*/model.safetensors"))
         weights.write_bytes(weights.read_bytes()[:100])  # cut off
-    else:
+    elif damage == "config":
         (copy / "config.json").write_text("[1, 2]")
+    elif damage == "config-without-model":
+        config = json.loads((copy / "config.json").read_text())
+        del config["model"]
+        (copy / "config.json").write_text(json.dumps(config))
+    else:
+        for state in copy.glob("checkpoints/*/state.json"):
+            state.write_text("{bad")
     _write(tmp_path / "good.png", _object_on_light(48, 48, (8, 40, 8, 40)))
     result = cli_run("predict", tmp_path / "good.png", "--checkpoint", copy, "--out", tmp_path / "out", "-q", ok=False)
     assert result.exit_code == 2 and needle in result.output and "Traceback" not in result.output
+
+
+class _RunsCode:
+    def __reduce__(self):
+        return (os.system, ("echo pwned > pwned.txt",))
+
+
+def test_a_weights_file_holding_code_is_refused_in_one_line_and_never_run(tmp_path, monkeypatch):
+    from physlabel.errors import UserError
+
+    monkeypatch.chdir(tmp_path)
+    evil = tmp_path / "evil.pt"
+    torch.save({"model": _RunsCode()}, evil)
+    from physlabel.model.physvggt import PhysVGGT
+    from physlabel.training.checkpoint import load_backbone_weights
+
+    with pytest.raises(UserError, match="evil.pt cannot be loaded as plain tensors"):  # train --weights, predict's fallback
+        load_backbone_weights(PhysVGGT(config=CONFIGS["tiny"]), evil)
+    assert not (tmp_path / "pwned.txt").exists()
 
 
 def test_eval_and_points(run, tmp_path, cli_run):
@@ -258,3 +283,41 @@ def test_demo_end_to_end(tmp_path, cli_run):
         assert json.loads((Path(p["out"]) / "summary.json").read_text())["image"] == p["image"]
         panel = base64.b64encode((Path(p["out"]) / "panel.png").read_bytes()).decode()
         assert html.count(panel) == 1
+
+
+def test_a_rerun_demo_trains_the_model_its_report_describes(tmp_path, cli_run):
+    args = ("demo", tmp_path / "demo", "--objects", "4", "--views", "2", "--size", "64", "--crop", "28", "-q")
+    cli_run(*args, "--epochs", "1")
+    cli_run(*args, "--epochs", "2")  # more epochs, same settings: resumed, not reused as it was
+    run = tmp_path / "demo" / "run"
+    from physlabel.training.checkpoint import checkpoint_dir
+
+    state = json.loads((checkpoint_dir(run) / "state.json").read_text())
+    assert state["epoch"] == 2 and [h["epoch"] for h in state["history"]] == [1, 2]
+    assert json.loads((tmp_path / "demo" / "report.json").read_text())["config"]["epochs"] == 2
+    cli_run(*args, "--epochs", "1", "--lr", "0.01")  # other settings: trained anew
+    stored = json.loads((run / "config.json").read_text())["train"]
+    assert stored["lr"] == 0.01 and stored["epochs"] == 1 and not (run / "checkpoints" / "epoch-0002").exists()
+
+
+def test_a_diverging_training_stops_and_a_broken_checkpoint_predicts_nothing(run, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    from physlabel.errors import UserError
+    from physlabel.training.checkpoint import checkpoint_dir
+
+    data = write_synthetic_shards(tmp_path / "data", train=8, validation=4, size=42, seed=0)
+    with pytest.raises(UserError, match="training diverged: the loss is"):
+        train(data, tmp_path / "diverged", model_config=CONFIGS["tiny"],
+              train_config=TrainConfig(epochs=2, crop=42, num_workers=0, batch_size=4, progress=False, lr=1e30),
+              report=lambda _: None)
+    broken = tmp_path / "broken"
+    shutil.copytree(run, broken)
+    weights = checkpoint_dir(broken) / "model.safetensors"
+    state = load_file(str(weights))
+    state = {k: torch.full_like(v, float("nan")) if v.is_floating_point() else v for k, v in state.items()}
+    save_file(state, str(weights))
+    _write(tmp_path / "good.png", _object_on_light(48, 48, (8, 40, 8, 40)))
+    results = predict_images([tmp_path / "good.png"], broken, tmp_path / "out", device="cpu", progress=False)
+    assert "are not finite numbers (NaN or inf): the checkpoint is broken" in results[0]["error"]
+    assert not (tmp_path / "out" / "good").exists()

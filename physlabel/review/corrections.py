@@ -143,10 +143,15 @@ def corrections_state(ws: Workspace, object_id: str) -> str | None:
 
 def check_correction(ws: Workspace, material: str, shore_scale: str, shore_min: Any, shore_max: Any) -> tuple[float, float]:
     """A user's values, checked as strictly as a model's answer: one-line UserError if wrong."""
+    names = ', '.join(ws.materials.names)
+    if not isinstance(material, str):  # a list or object is not a name (and cannot be looked up)
+        raise UserError(f"material must be a string naming one of the workspace's table ({names})")
     if material not in ws.materials.by_name:
-        raise UserError(f"unknown material {material!r} (the workspace's table has {', '.join(ws.materials.names)})")
-    if shore_scale not in SCALES:
+        raise UserError(f"unknown material {material!r} (the workspace's table has {names})")
+    if not isinstance(shore_scale, str) or shore_scale not in SCALES:
         raise UserError(f"Shore scale must be A or D, not {shore_scale!r}")
+    if isinstance(shore_min, bool) or isinstance(shore_max, bool):  # float(True) would read as 1
+        raise UserError("Shore range must be two numbers")
     try:
         lo, hi = float(shore_min), float(shore_max)
     except (TypeError, ValueError):
@@ -166,6 +171,8 @@ def write_corrections(ws: Workspace, object_id: str, targets: Iterable[tuple[str
     targets = sorted(set((str(v), int(p)) for v, p in targets))
     if not targets:
         raise UserError("nothing to correct")
+    if reviewer is not None and not isinstance(reviewer, str):
+        raise UserError(f"reviewer must be a string, not {type(reviewer).__name__}")
     reviewer = (reviewer or "").strip()[:80] or None
     stamp = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     with _writing(ws, "writing a correction"):

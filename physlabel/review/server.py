@@ -47,10 +47,11 @@ def _targets(ws: Workspace, object_id: str, view: str, part: int, track: bool) -
 def apply_correction(ws: Workspace, body: dict[str, Any], reviewer: str | None = None) -> dict[str, Any]:
     """The /api/correct request: checks it, writes the correction(s), says what was done."""
     object_id, view, part = _where(ws, body)
-    targets, before, track = _targets(ws, object_id, view, part, bool(body.get("track")))
+    reviewer = _reviewer(body, reviewer)
+    targets, before, track = _targets(ws, object_id, view, part, _track_wanted(body))
     written = write_corrections(ws, object_id, targets, material=body.get("material"),
                                 shore_scale=body.get("shore_scale"), shore_min=body.get("shore_min"),
-                                shore_max=body.get("shore_max"), reviewer=body.get("reviewer") or reviewer,
+                                shore_max=body.get("shore_max"), reviewer=reviewer,
                                 scope="track" if track else "part", track=track, before=before)
     c = written[0]
     where = f"{len(written)} parts of track {track}" if track else f"view {view} part {part}"
@@ -60,7 +61,7 @@ def apply_correction(ws: Workspace, body: dict[str, Any], reviewer: str | None =
 
 def apply_removal(ws: Workspace, body: dict[str, Any]) -> dict[str, Any]:
     object_id, view, part = _where(ws, body)
-    targets, _, track = _targets(ws, object_id, view, part, bool(body.get("track")))
+    targets, _, track = _targets(ws, object_id, view, part, _track_wanted(body))
     n = remove_corrections(ws, object_id, targets)
     return {"ok": True, "removed": n,
             "message": f"{object_id}: {n} correction{'s' if n != 1 else ''} removed; the model's label applies again"
@@ -72,12 +73,46 @@ def _where(ws: Workspace, body: Any) -> tuple[str, str, int]:
         raise UserError("the request must be a JSON object")
     try:
         object_id, view = check_id("object id", body.get("object_id")), check_id("view", body.get("view"))
-        part = int(body.get("part"))
-    except (ItemError, TypeError, ValueError) as exc:
+    except ItemError as exc:
         raise UserError(f"bad part reference ({exc})") from None
+    part = _part_number(body.get("part"))
     if not ws.has_record("ingest", object_id):
         raise UserError(f"no object {object_id!r} in this workspace")
     return object_id, view, part
+
+
+def _part_number(value: Any) -> int:
+    """`part` as the page sends it, a JSON integer (or its decimal text). Not a float: int()
+    would quietly truncate 1.7 to part 1 and fail on 1e400; not a bool, which is an int."""
+    if isinstance(value, str) and re.fullmatch(r"\s*[+-]?\d{1,18}\s*", value):
+        return int(value)
+    if isinstance(value, int) and not isinstance(value, bool):
+        return value
+    raise UserError(f"bad part reference (part must be an integer, not {_shown(value)})")
+
+
+def _track_wanted(body: dict[str, Any]) -> bool:
+    """`track`: true, false or absent; anything else ("no" is truthy) is refused."""
+    track = body.get("track")
+    if track is not None and not isinstance(track, bool):
+        raise UserError(f"track must be true or false, not {_shown(track)}")
+    return bool(track)
+
+
+def _reviewer(body: dict[str, Any], default: str | None) -> str | None:
+    """The reviewer the request names (a string), else the one the server was started with."""
+    given = body.get("reviewer")
+    if given is None:
+        return default
+    if not isinstance(given, str):
+        raise UserError(f"reviewer must be a string, not {_shown(given)}")
+    return given.strip() or default
+
+
+def _shown(value: Any) -> str:
+    """A request value for a one-line error, cut short (a body can be 64 KiB)."""
+    text = json.dumps(value) if isinstance(value, (bool, int, float, str, type(None))) else type(value).__name__
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 class ReviewServer(ThreadingHTTPServer):
@@ -176,6 +211,9 @@ class ReviewHandler(BaseHTTPRequestHandler):
             return self._json(HTTPStatus.BAD_REQUEST, {"error": str(exc)})
         except ValueError as exc:  # not JSON
             return self._json(HTTPStatus.BAD_REQUEST, {"error": f"request body is not JSON ({exc})"})
+        except Exception:  # a bug: logged, and the browser still gets an answer, not a closed connection
+            log.exception("review server: %s failed", path)
+            return self._json(HTTPStatus.INTERNAL_SERVER_ERROR, {"error": "internal error (see the server's log)"})
 
 
 def make_server(ws: Workspace, host: str = "127.0.0.1", port: int = 8765, reviewer: str | None = None) -> ReviewServer:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import pickle
 import shutil
 from pathlib import Path
 from typing import Any
@@ -42,16 +43,40 @@ def _load_safetensors(path: Path) -> dict[str, torch.Tensor]:
         raise UserError(f"{path} cannot be read ({type(exc).__name__}: {exc}); retrain or restore the file") from None
 
 
+def _load_torch(path: Path, *, mmap: bool = False) -> Any:
+    """torch.load with weights_only=True; a file it refuses (a pickle of code, a cut-off
+    archive) is one line naming the file, never loaded another way."""
+    try:
+        try:
+            return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+        except RuntimeError:
+            if not mmap:
+                raise
+            return torch.load(path, map_location="cpu", weights_only=True)  # old non-zip format cannot be memory-mapped
+    except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as exc:
+        first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        raise UserError(f"{path} cannot be loaded as plain tensors ({first}); retrain or restore the file") from None
+
+
+def read_state_json(ck_dir: Path) -> dict[str, Any]:
+    """An epoch folder's state.json: {epoch, step, history, ...}."""
+    path = ck_dir / "state.json"
+    try:
+        state = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise UserError(f"{path} cannot be read ({exc}); retrain or restore the file") from None
+    if not isinstance(state, dict) or not isinstance(state.get("epoch"), int):
+        raise UserError(f"{path} is not an epoch's state (no epoch number); retrain or restore the file")
+    return state
+
+
 def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     """safetensors or a torch pickle read with weights_only=True (never arbitrary objects)."""
     if not path.is_file():
         raise UserError(f"weights file not found: {path}")
     if path.suffix == ".safetensors":
         return _load_safetensors(path)
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-    except RuntimeError:  # old non-zip format cannot be memory-mapped
-        obj = torch.load(path, map_location="cpu", weights_only=True)
+    obj = _load_torch(path, mmap=True)
     for key in ("model", "state_dict", "module"):  # common wrappers around a state dict
         if isinstance(obj, dict) and key in obj and isinstance(obj[key], dict):
             obj = obj[key]
@@ -111,6 +136,9 @@ def read_run_config(run_dir: str | Path) -> dict[str, Any]:
         raise UserError(f"{path} holds a JSON {type(cfg).__name__}, not a training run's settings")
     if cfg.get("format") != FORMAT:
         raise UserError(f"{path}: unknown checkpoint format {cfg.get('format')!r}")
+    missing = [k for k in ("model", "train", "normalisation") if not isinstance(cfg.get(k), dict)]
+    if missing:
+        raise UserError(f"{path} has no {missing[0]} settings; retrain or restore the file")
     return cfg
 
 
@@ -166,8 +194,8 @@ def load_training_state(model: PhysVGGT, optimizer: torch.optim.Optimizer | None
     if bad:
         raise UserError(f"{ck_dir}: checkpoint does not match the model ({bad[:3]} ...)")
     if optimizer is not None:
-        optimizer.load_state_dict(torch.load(ck_dir / "optimizer.pt", map_location="cpu", weights_only=True))
-    return json.loads((ck_dir / "state.json").read_text())
+        optimizer.load_state_dict(_load_torch(ck_dir / "optimizer.pt"))
+    return read_state_json(ck_dir)
 
 
 def load_model(run_dir: str | Path, device: str | torch.device = "cpu", *, which: str = "best",

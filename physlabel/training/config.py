@@ -19,7 +19,8 @@ from physlabel.errors import UserError
 # from it, so a library call and the command refuse the same values.
 LIMITS: dict[str, tuple[float | None, float | None, bool]] = {
     "lr": (0.0, None, True), "weight_decay": (0.0, None, False), "grad_clip": (0.0, None, False),
-    "batch_size": (1, None, False), "epochs": (1, None, False), "seed": (0, None, False),
+    "batch_size": (2, None, False),  # 2: the mass head's batch norm needs two samples a step in training
+    "epochs": (1, None, False), "seed": (0, None, False),
     "crop": (14, None, False), "charbonnier_eps": (0.0, None, True), "lambda_rank": (0.0, None, False),
     "rank_pairs": (1, None, False), "rank_tau": (0.0, None, True),
     "rank_eps": (0.0, None, False), "lambda_mass": (0.0, None, False), "num_workers": (0, None, False),

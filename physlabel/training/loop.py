@@ -255,6 +255,9 @@ def train(shards: str | Path, out: str | Path, *, model_config: ModelConfig, tra
             batch = _to(batch, device)
             out = runner(net, batch)
             loss, parts = total_loss(out, batch, cfg, generator=gen)
+            if not math.isfinite(parts["loss"]):  # diverged: every later step and checkpoint would be NaN too
+                raise UserError(f"training diverged: the loss is {parts['loss']} at epoch {epoch}, step {state['step'] + 1}; "
+                                "lower --lr (checkpoints of finished epochs are kept)")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:
