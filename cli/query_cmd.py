@@ -19,7 +19,8 @@ from physlabel.cli.vlm_options import backend_options, pop_vlm_options, vlm_opti
 @vlm_options
 @click.option("--min-confidence", type=FiniteFloatRange(0, 1), default=0.5, show_default=True,
               help="Answers below this confidence are kept as low_confidence and not used downstream.")
-@click.option("--panel-size", type=click.IntRange(32), default=336, show_default=True, help="Pixels per panel side.")
+@click.option("--panel-size", type=click.IntRange(32, 4096), default=336, show_default=True,
+              help="Pixels per panel side (a VLM takes a few hundred; at most 4096).")
 @click.option("--panel-format", type=click.Choice(["jpeg", "png"]), default="jpeg", show_default=True)
 @click.option("--save-panels", is_flag=True, help="Keep the query images under objects/<id>/query/.")
 @click.option("--prompt-version", default="query_v1", show_default=True, help="Template in prompts/.")

@@ -8,7 +8,7 @@ from physlabel.cli.common import quiet_option
 
 @click.command("synth")
 @click.argument("out", type=click.Path(file_okay=False))
-@click.option("--objects", default=24, show_default=True, type=click.IntRange(1), help="Number of objects to write.")
+@click.option("--objects", default=24, show_default=True, type=click.IntRange(1, 10_000_000), help="Number of objects to write.")
 @click.option("--views", default=8, show_default=True, type=click.IntRange(1, 999), help="Calibrated views per object.")
 @click.option("--size", default=256, show_default=True, type=click.IntRange(32), help="Image width and height in pixels.")
 @click.option("--seed", default=0, show_default=True, type=click.IntRange(0),

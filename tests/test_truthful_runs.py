@@ -325,7 +325,8 @@ def test_bad_pipeline_files_are_one_line_before_any_stage_runs(tmp_path, cli_run
 @pytest.mark.parametrize("args", [
     ["segment", "--max-parts", "0"], ["query", "--concurrency", "0"], ["query", "--read-timeout", "0"],
     ["query", "--min-confidence", "1.5"], ["rasterize", "--shard-size", "0"], ["run", "--workers", "0"],
-    ["run", "--query-panel-size", "8"],
+    ["run", "--query-panel-size", "8"], ["query", "--panel-size", "100000000"], ["query", "--min-confidence", "nan"],
+    ["query", "--read-timeout", "inf"], ["segment", "--merge-threshold", "nan"],
 ])
 def test_numeric_options_are_range_checked(tmp_path, cli_run, args):
     ws = _ws(tmp_path, n=1, segmented=False)
@@ -552,3 +553,16 @@ def test_status_reads_each_record_file_once(tmp_path, monkeypatch):
     status = workspace_status(ws)
     assert status["stages"]["refine"]["done"] == 3
     assert reads and max(reads.values()) == 1
+
+
+@pytest.mark.parametrize("section,line,needle", [
+    ("segment", "max_parts = 2.9", "'2.9' is not a valid integer"),  # not cut to 2
+    ("segment", "superpixels = true", "'true' is not a valid integer"),  # not read as 1
+    ("query", "min_confidence = nan", "not a finite number"),
+])
+def test_pipeline_file_values_are_parsed_as_their_flags_are(tmp_path, cli_run, section, line, needle):
+    ws = _ws(tmp_path, n=1, segmented=False)
+    (tmp_path / "p.toml").write_text(f"[{section}]\n{line}\n")
+    result = cli_run("run", ws.root, "--config", tmp_path / "p.toml", "--backend", "mock", ok=False)
+    assert result.exit_code == 2 and needle in result.output and "Traceback" not in result.output
+    assert not (ws.root / "pipeline.json").exists()
