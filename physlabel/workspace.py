@@ -117,17 +117,22 @@ class Workspace:
         return sorted(p.parent.name for p in base.glob("*/object.json"))
 
     def object_record(self, object_id: str) -> dict[str, Any]:
-        return self._read_record_file(self.object_dir(object_id) / "object.json")
+        path = self.object_dir(object_id) / "object.json"
+        record = self._record_at(path)
+        if record is None:
+            raise FileNotFoundError(errno.ENOENT, "no such record", str(path))
+        return record
 
-    def _read_record_file(self, path: Path) -> dict[str, Any]:
-        """A record's content. One that is not a JSON object (cut off when a disk filled,
-        edited by hand) is an ItemError naming the file: that object fails, the others go on."""
+    def _record_at(self, path: Path) -> dict[str, Any] | None:
+        """A record's content, None when there is no such file (read once). One that is not
+        a JSON object (cut off when a disk filled, edited by hand) is an ItemError naming
+        the file: that object fails, the others go on."""
         snapshot = self.__dict__.get("_snapshot")
         if snapshot is not None and ("json", path) in snapshot:
             return snapshot[("json", path)]
         data = self._record_bytes(path)
         if data is None:
-            raise FileNotFoundError(errno.ENOENT, "no such record", str(path))
+            return None
         try:
             record = json.loads(data)
         except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
@@ -186,8 +191,7 @@ class Workspace:
         return self.record_path(stage, object_id).is_file()
 
     def read_record(self, stage: str, object_id: str) -> dict[str, Any] | None:
-        path = self.record_path(stage, object_id)
-        return self._read_record_file(path) if self._record_bytes(path) is not None else None
+        return self._record_at(self.record_path(stage, object_id))
 
     def write_record(self, stage: str, object_id: str, record: dict[str, Any]) -> None:
         atomic_write_json(self.record_path(stage, object_id), record)
