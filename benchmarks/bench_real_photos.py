@@ -4,7 +4,8 @@ segment without any mask, and the overlay sheet of docs/segment.md.
     .venv/bin/pip install -e '.[photos]'      # scikit-image: this script and the docs only
     .venv/bin/python benchmarks/bench_real_photos.py [--sheet docs/segment_real_photos.jpg]
 
-The coffee cup is a JPEG without alpha, mask or depth (the colour-only foreground). The
+The coffee cup is a JPEG without alpha, mask or depth (the colour-only foreground), and the
+same photo as scikit-image ships it (PNG, `coffee_as_shipped`, no JPEG round trip). The
 motorcycle is the left image of scikit-image's stereo pair; its shipped disparity d becomes
 a depth map 1000 / d (scale does not matter), so it runs as an RGB-D view; its foreground
 without depth is shown beside. Each is segmented with the classical defaults and with
@@ -28,6 +29,8 @@ def write_sources(src: Path) -> None:
 
     (src / "coffee").mkdir(parents=True)
     Image.fromarray(skimage.data.coffee()).save(src / "coffee" / "000.jpg", quality=95)
+    (src / "coffee_as_shipped").mkdir()  # the same photo without the JPEG round trip
+    Image.fromarray(skimage.data.coffee()).save(src / "coffee_as_shipped" / "000.png")
     left, _, disparity = skimage.data.stereo_motorcycle()
     (src / "motorcycle" / "depth").mkdir(parents=True)
     Image.fromarray(left).save(src / "motorcycle" / "000.png")
@@ -68,7 +71,7 @@ def main() -> None:
             ws = Path(tmp) / label.replace(" ", "_")
             subprocess.run(cli + ["ingest", str(src), str(ws), "-q"], check=True, stdout=subprocess.DEVNULL)
             subprocess.run(cli + ["segment", str(ws), "-q", *extra], check=True, stdout=subprocess.DEVNULL)
-            for name in ("coffee", "motorcycle"):
+            for name in ("coffee", "coffee_as_shipped", "motorcycle"):
                 entry = json.loads((ws / "objects" / name / "segment.json").read_text())["views"]["000"]
                 fg = read_label_png(ws / "objects" / name / entry["foreground"]) > 0
                 parts = read_label_png(ws / "objects" / name / entry["parts"])

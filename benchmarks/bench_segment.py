@@ -90,6 +90,7 @@ def main() -> None:
 def _line(key: str, q: dict) -> str:
     return (f"{key}: foreground IoU {q['foreground_iou']:.4f} ({q['failed_views']} views failed), "
             f"mean best-match IoU {q['mean_best_iou']:.4f}, parts per gt part {q['parts_per_gt_part']:.3f}, "
+            f"material purity {q['material_purity']:.4f}, "
             f"found at 0.5 {q['found_at_iou_0.5']:.3f}, over-segmented gt parts {q['over_segmented_gt_parts']}, "
             f"under-segmented parts {q['under_segmented_pred_parts']} ({q['gt_parts']} gt parts, {q['views']} views)")
 

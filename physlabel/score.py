@@ -35,9 +35,9 @@ def _gt_views(ws: Workspace):
 def score_segmentation(ws: Workspace) -> dict[str, Any] | None:
     """Mean best-match IoU of ground-truth parts; over- and under-segmentation counts."""
     ious, over, under, views, gt_parts, pred_parts = [], 0, 0, 0, 0, 0
-    fg_ious, failed = [], 0
+    fg_ious, failed, pure, with_material = [], 0, 0, 0
     failed_objects = ws.failures("segment")
-    for object_id, _, view, gt in _gt_views(ws):
+    for object_id, record, view, gt in _gt_views(ws):
         try:
             fg, pred = view_part_map(ws, object_id, view, "raw")
         except ItemError:
@@ -50,6 +50,9 @@ def score_segmentation(ws: Workspace) -> dict[str, Any] | None:
         gt_ids = [g for g in np.unique(gt) if g > 0]
         pred_ids = [p for p in np.unique(pred) if p > 0]
         pred_parts += len(pred_ids)
+        n_pure, n_material = _material_purity(gt, pred, record)
+        pure += n_pure
+        with_material += n_material
         # Contingency table of pixel counts between ground-truth and predicted ids.
         n_gt, n_pred = int(gt.max()) + 1, int(pred.max()) + 1
         joint = np.bincount(gt.ravel().astype(np.int64) * n_pred + pred.ravel(), minlength=n_gt * n_pred).reshape(n_gt, n_pred)
@@ -77,8 +80,32 @@ def score_segmentation(ws: Workspace) -> dict[str, Any] | None:
             "over_segmented_gt_parts": over, "under_segmented_pred_parts": under,
             "parts_per_gt_part": pred_parts / gt_parts if gt_parts else None,
             "foreground_iou": float(np.mean(fg_ious)) if fg_ious else None, "failed_views": failed,
+            "material_purity": pure / with_material if with_material else None,
             "aggregation": "mean over ground-truth parts of all views; foreground IoU: mean over views "
-                           "(failed views 0); parts per gt part: all predicted over all ground-truth parts"}
+                           "(failed views 0); parts per gt part: all predicted over all ground-truth parts; "
+                           "material purity: share of ground-truth object pixels whose predicted part's "
+                           "majority ground-truth material is their own (what a labeller that is always "
+                           "right could reach with these parts)"}
+
+
+def _material_purity(gt: np.ndarray, pred: np.ndarray, record: dict) -> tuple[int, int]:
+    """(pixels whose predicted part's majority material is their own, pixels with a
+    ground-truth material) of one view; parts of one material merged cost nothing here,
+    parts of two materials merged cost the smaller one's pixels."""
+    materials = {int(k): v["material"] for k, v in (record["gt"].get("parts") or {}).items() if "material" in v}
+    if not materials:
+        return 0, 0
+    names = sorted(set(materials.values()))
+    code = np.zeros(int(gt.max()) + 1, np.int64)
+    for part, name in materials.items():
+        if part < len(code):
+            code[part] = names.index(name) + 1
+    truth = code[gt]
+    majority = np.zeros(int(pred.max()) + 1, np.int64)
+    for part, name in majority_gt_material(gt, pred, materials).items():
+        majority[part] = names.index(name) + 1
+    has = truth > 0
+    return int((has & (majority[pred] == truth)).sum()), int(has.sum())
 
 
 def _vote_materials(ws: Workspace, object_id: str) -> dict[tuple[str, int], str]:

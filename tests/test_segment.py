@@ -650,3 +650,106 @@ def test_strips_between_parts_join_a_neighbour_and_thin_parts_against_the_backgr
     big_fg = cv2.resize(fg.astype(np.uint8), (512, 512), interpolation=cv2.INTER_NEAREST) > 0
     big, _ = clean_part_map(big_labels, big_fg, PostConfig().for_backend("classical"))
     assert len(np.unique(big[big_fg])) == 3
+
+
+def _srgb(linear: np.ndarray) -> np.ndarray:
+    x = np.clip(linear, 0, 1)
+    return (np.where(x <= 0.0031308, x * 12.92, 1.055 * x ** (1 / 2.4) - 0.055) * 255).round().astype(np.uint8)
+
+
+def _glossy_scene(kind: str, size: int = 128):
+    """A red glaze (part 1, linear RGB, light added to it as a physical highlight would be)
+    beside a part of another hue (2); no depth. kind "band": a soft glossy band across the
+    part; "spot": a bright highlight on a shaded ball."""
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:size, 0:size] / size
+    lin = np.full((size, size, 3), 0.8)
+    gt = np.zeros((size, size), np.int32)
+    glaze = np.array([0.45, 0.05, 0.03])
+    if kind == "band":
+        part = (xx > 0.06) & (xx < 0.7) & (yy > 0.1) & (yy < 0.9)
+        light = glaze + 0.35 * np.exp(-((xx - 0.38) ** 2) / (2 * 0.06 ** 2))[..., None]
+        other, colour = (xx > 0.75) & (xx < 0.95) & (yy > 0.1) & (yy < 0.9), (0.45, 0.16, 0.02)  # orange
+    else:
+        part = (xx - 0.42) ** 2 + (yy - 0.5) ** 2 < 0.33 ** 2
+        shade = np.exp(-4.5 * np.clip(xx - 0.15, 0, 1))[..., None]
+        light = glaze * shade + 0.9 * np.exp(-((xx - 0.3) ** 2 + (yy - 0.38) ** 2) / 0.035 ** 2)[..., None]
+        other, colour = (xx > 0.78) & (xx < 0.95) & (yy > 0.2) & (yy < 0.8), (0.04, 0.08, 0.4)  # blue
+    gt[part], gt[other] = 1, 2
+    lin[part] = light[part]
+    lin[other] = colour
+    rgb = _srgb(lin).astype(np.int16) + rng.integers(-2, 3, (size, size, 3))
+    return np.clip(rgb, 0, 255).astype(np.uint8), gt
+
+
+def _colour_only_parts(rgb, gt, **cfg):
+    from physlabel.segment.classical import ClassicalConfig, segment_classical
+
+    raw, scores = segment_classical(rgb, gt > 0, None, replace(ClassicalConfig(), **cfg))
+    parts, _ = clean_part_map(raw, gt > 0, PostConfig().for_backend("classical"), scores)
+    return parts
+
+
+def test_dichromatic_distance_forgives_shading_and_highlights_not_hue():
+    from physlabel.segment.classical import ClassicalConfig, dichromatic_distance
+
+    cfg = ClassicalConfig().colour_only()
+    red = np.array([0.45, 0.05, 0.03])
+    colours = np.array([red, red * 0.2, red + 0.3, [0.45, 0.25, 0.02], [0.4, 0.4, 0.38]])
+    d = dichromatic_distance(colours, np.zeros(4, int), np.arange(1, 5), cfg)
+    assert d[0] < 0.25 * cfg.threshold and d[1] < 0.25 * cfg.threshold  # shaded, highlighted
+    assert d[2] > cfg.threshold  # orange-yellow: another hue
+    assert np.isinf(d[3])  # grey has no hue to compare
+
+
+def test_colour_only_merging_keeps_a_glossy_band_in_its_part():
+    """Without depth, a soft highlight band across a red glaze does not cut it (it did, into
+    three to five parts), while an orange part beside it stays apart."""
+    rgb, gt = _glossy_scene("band")
+    parts = _colour_only_parts(rgb, gt)
+    assert min(_best_ious(gt, parts)) > 0.95
+    before = _colour_only_parts(rgb, gt, no_depth_hue_weight=0.0, no_depth_highlight_share=0.0)
+    assert min(_best_ious(gt, before)) < 0.8
+
+
+def test_highlight_spot_joins_the_part_it_lies_on():
+    rgb, gt = _glossy_scene("spot")
+    parts = _colour_only_parts(rgb, gt)
+    assert min(_best_ious(gt, parts)) > 0.95
+    kept_apart = _colour_only_parts(rgb, gt, no_depth_highlight_share=0.0)
+    assert len(np.unique(kept_apart[gt == 1])) > 1
+
+
+def test_grabcut_foreground_is_the_same_whatever_opencv_drew_before():
+    """k-means++ and GrabCut draw from OpenCV's per-thread RNG; the mask of a photo must not
+    depend on what the worker did before it (it did, by up to 23 pixels here)."""
+    from physlabel.segment.foreground import grabcut_foreground
+
+    yy, xx = np.mgrid[0:160, 0:160]
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        wood = 110 + 40 * np.sin(xx / 3.0 + 2 * np.sin(yy / 17.0)) + rng.normal(0, 12, (160, 160))
+        rgb = np.stack([wood, wood * 0.7, wood * 0.45], -1)
+        obj = (xx - 80) ** 2 / 45 ** 2 + (yy - 85) ** 2 / 38 ** 2 < 1
+        rgb[obj] = np.array([150, 40, 35]) + rng.normal(0, 25, (int(obj.sum()), 3))
+        rgb = np.clip(rgb, 0, 255).astype(np.uint8)
+        first = grabcut_foreground(rgb)
+        cv2.setRNGSeed(1000 + seed)
+        cv2.kmeans(rng.random((50, 3)).astype(np.float32), 3, None, (cv2.TERM_CRITERIA_MAX_ITER, 5, 1), 1,
+                   cv2.KMEANS_PP_CENTERS)
+        assert np.array_equal(first, grabcut_foreground(rgb)), seed
+
+
+def test_material_purity_charges_only_parts_that_mix_materials():
+    from physlabel.score import _material_purity
+
+    gt = np.zeros((10, 10), np.int32)
+    gt[:, :4], gt[:, 4:7], gt[:, 7:9] = 1, 2, 3  # 40 + 30 wood px, 20 steel px, 10 background
+    record = {"gt": {"parts": {"1": {"material": "wood"}, "2": {"material": "wood"}, "3": {"material": "steel"}}}}
+    one_wood = np.where(gt == 3, 2, np.where(gt > 0, 1, 0))  # the two wood parts merged
+    assert _material_purity(gt, one_wood, record) == (90, 90)
+    mixed = np.where(gt >= 2, 2, gt)  # the second wood part and the steel one merged
+    assert _material_purity(gt, mixed, record) == (70, 90)  # the steel pixels took wood
+    missed = one_wood.copy()
+    missed[:, 0] = 0  # ten wood pixels left out of the object
+    assert _material_purity(gt, missed, record) == (80, 90)

@@ -91,6 +91,23 @@ class ClassicalConfig:
     no_depth_texture_weight: float = 0.5
     no_depth_lightness_weight: float = 0.5
     no_depth_orient_weight: float = 0.0  # with threshold 9 the orientation cue over-splits JPEG noise
+    # without depth, colour must also forgive shading and highlights (dichromatic_distance):
+    # two regions whose mean colours differ by shading or by a highlight cost their hue
+    # difference (degrees x hue_weight) plus chroma_weight x |log| of the ratio of saturation
+    # (shading keeps it) or of chroma (a highlight keeps it), when that is below the Lab
+    # distance; hue_weight 0 disables (the default with depth: there, a bookcase's boards of
+    # one wood would merge; docs/segment.md)
+    hue_weight: float = 0.0
+    chroma_weight: float = 20.0
+    chromatic_saturation: float = 0.06  # below it (both regions) hue is noise: Lab distance only
+    no_depth_hue_weight: float = 0.6
+    # a highlight region: at most highlight_area of the neighbour that holds highlight_share of
+    # its outline, of that neighbour's hue (within highlight_hue_deg) or white and brighter,
+    # joins it (colour-only, after grouping); highlight_share 0 disables (the default with depth)
+    highlight_share: float = 0.0
+    highlight_area: float = 0.05
+    highlight_hue_deg: float = 20.0
+    no_depth_highlight_share: float = 0.7
     # grouping of repeated pieces (four legs, two arms: one physical part, one finish):
     # regions that do not touch are grouped when their appearance is nearly identical and
     # their size and shape are alike; 0 disables
@@ -115,7 +132,8 @@ class ClassicalConfig:
     def colour_only(self) -> "ClassicalConfig":
         return replace(self, threshold=self.no_depth_threshold, edge_weight=self.no_depth_edge_weight,
                        texture_weight=self.no_depth_texture_weight, lightness_weight=self.no_depth_lightness_weight,
-                       orient_weight=self.no_depth_orient_weight)
+                       orient_weight=self.no_depth_orient_weight, hue_weight=self.no_depth_hue_weight,
+                       highlight_share=self.no_depth_highlight_share)
 
 
 def _weighted_lab(rgb: np.ndarray, lw: float) -> np.ndarray:
@@ -139,6 +157,40 @@ def region_colour(node: np.ndarray, lightness_weight: float) -> np.ndarray:
     L = mean[:, 0] / max(lightness_weight, 1e-6)
     scale = CHROMA_REFERENCE / np.maximum(L + 16.0, 1.0)
     return np.concatenate([mean[:, :1], mean[:, 1:3] * scale[:, None]], 1)
+
+
+def linear_rgb(rgb: np.ndarray) -> np.ndarray:
+    """sRGB uint8 -> linear RGB (0..1), where light adds and shading scales."""
+    x = rgb.astype(np.float32) / 255.0
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
+
+
+def _chromatic(mean_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per mean linear colour: its chromatic part (the colour minus its grey, a vector in the
+    plane normal to white), that part's length (chroma) and chroma / brightest channel
+    (saturation)."""
+    perp = mean_rgb - mean_rgb.mean(1, keepdims=True)
+    chroma = np.linalg.norm(perp, axis=1)
+    return perp, chroma, chroma / (mean_rgb.max(1) + 1e-6)
+
+
+def _hue_degrees(perp: np.ndarray, chroma: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    cos = (perp[u] * perp[v]).sum(1) / np.maximum(chroma[u] * chroma[v], 1e-12)
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def dichromatic_distance(mean_rgb: np.ndarray, u: np.ndarray, v: np.ndarray, cfg: "ClassicalConfig") -> np.ndarray:
+    """Colour distance of regions u and v (mean linear RGB) that forgives what light does to
+    one finish (the dichromatic reflection model, white light): shading scales the colour,
+    so hue and saturation stay; a highlight adds white, so hue and chroma stay. Hue
+    difference x hue_weight + chroma_weight x the smaller |log| ratio of saturation or of
+    chroma; inf where either region is nearly grey (its hue is noise)."""
+    perp, chroma, sat = _chromatic(mean_rgb)
+    shading = np.abs(np.log((sat[u] + 0.01) / (sat[v] + 0.01)))
+    highlight = np.abs(np.log((chroma[u] + 0.02) / (chroma[v] + 0.02)))
+    d = cfg.hue_weight * _hue_degrees(perp, chroma, u, v) + cfg.chroma_weight * np.minimum(shading, highlight)
+    grey = (sat[u] <= cfg.chromatic_saturation) | (sat[v] <= cfg.chromatic_saturation)
+    return np.where(grey, np.inf, d)
 
 
 def texture_orientation(rgb: np.ndarray, window: int) -> np.ndarray:
@@ -254,19 +306,22 @@ class _Graph:
     """Region adjacency graph of superpixels; merging is vectorised (see merge_all)."""
 
     def __init__(self, labels: np.ndarray, lab: np.ndarray, edge: np.ndarray,
-                 cues: PairCues | None, cfg: ClassicalConfig, orient: np.ndarray | None = None):
+                 cues: PairCues | None, cfg: ClassicalConfig, orient: np.ndarray | None = None,
+                 linear: np.ndarray | None = None):
         n = int(labels.max()) + 1
         flat = labels.ravel()
         self.n = n
         L = lab[..., 0].ravel().astype(np.float64)
         # per superpixel: area, sum of L, a, b, sum of L^2, sums of the texture orientation
-        # vector (additive, so regions keep exact stats)
+        # vector, then (dichromatic distance only) sums of linear R, G, B (additive, so
+        # regions keep exact stats)
         if orient is None:
             orient = np.zeros(labels.shape + (2,), np.float32)
+        extra = [] if linear is None else [np.bincount(flat, linear[..., c].ravel(), n) for c in range(3)]
         self.node = np.stack([np.bincount(flat, minlength=n).astype(np.float64)]
                              + [np.bincount(flat, lab[..., c].ravel(), n) for c in range(3)]
                              + [np.bincount(flat, L * L, n)]
-                             + [np.bincount(flat, orient[..., c].ravel(), n) for c in range(2)], 1)
+                             + [np.bincount(flat, orient[..., c].ravel(), n) for c in range(2)] + extra, 1)
         a, b = _pairs(labels)
         e = np.concatenate([np.maximum(edge[:, :-1], edge[:, 1:]).ravel(),
                             np.maximum(edge[:-1, :], edge[1:, :]).ravel()]).astype(np.float64)
@@ -385,7 +440,10 @@ class _Graph:
         orient = node[:, 5:7] / area[:, None]
         small = np.minimum(area[u], area[v])
         trust = small / (small + cfg.orient_area) if cfg.orient_area > 0 else 1.0
-        return (cfg.colour_weight * np.linalg.norm(colour[u] - colour[v], axis=1)
+        distance = np.linalg.norm(colour[u] - colour[v], axis=1)
+        if cfg.hue_weight > 0 and node.shape[1] > 7:
+            distance = np.minimum(distance, dichromatic_distance(node[:, 7:10] / area[:, None], u, v, cfg))
+        return (cfg.colour_weight * distance
                 + cfg.texture_weight * np.abs(std[u] - std[v])
                 + cfg.orient_weight * trust * np.linalg.norm(orient[u] - orient[v], axis=1))
 
@@ -451,6 +509,52 @@ class _Graph:
         self.rep = _roots(parent)[self.rep]
         return self.rep
 
+    def absorb_highlights(self, sp: np.ndarray) -> np.ndarray:
+        """Regions (after grouping) that are small beside the neighbour holding most of their
+        outline and are of its hue, or white and brighter than it, join it: a highlight on a
+        glossy part, which the merging keeps apart by its lightness and saturation. Rounds
+        until none is left; needs the linear RGB sums (returns rep unchanged without them)."""
+        cfg = self.cfg
+        if cfg.highlight_share <= 0 or self.node.shape[1] <= 7:
+            return self.rep
+        for _ in range(20):
+            labels = np.where(sp > 0, self.rep[sp], 0)
+            n = self.n
+            flat = labels.ravel()
+            area = np.bincount(flat, minlength=n).astype(np.float64)
+            rgb = np.stack([np.bincount(self.rep, self.node[:, 7 + c], n) for c in range(3)], 1)
+            perp, chroma, sat = _chromatic(rgb / np.maximum(area, 1.0)[:, None])
+            a = np.concatenate([labels[:, :-1].ravel(), labels[:-1, :].ravel()])
+            b = np.concatenate([labels[:, 1:].ravel(), labels[1:, :].ravel()])
+            cross = a != b
+            a, b = a[cross], b[cross]
+            key, count = np.unique(np.concatenate([a * n + b, b * n + a]), return_counts=True)
+            ka, kb = key // n, key % n  # every side of each boundary, background (0) included
+            outline = np.bincount(ka, count, n)
+            order = np.lexsort((-count, ka))
+            first = np.ones(len(order), bool)
+            first[1:] = ka[order][1:] != ka[order][:-1]
+            src, dst, shared = ka[order][first], kb[order][first], count[order][first]
+            ok = (src > 0) & (dst > 0) & (shared >= cfg.highlight_share * outline[src]) \
+                & (area[src] <= cfg.highlight_area * area[dst])
+            src, dst = src[ok], dst[ok]
+            mean = rgb / np.maximum(area, 1.0)[:, None]
+            same_hue = (sat[src] > cfg.chromatic_saturation) & (sat[dst] > cfg.chromatic_saturation) \
+                & (_hue_degrees(perp, chroma, src, dst) <= cfg.highlight_hue_deg)
+            white = (sat[src] <= cfg.chromatic_saturation) & (mean[src].min(1) > mean[dst].max(1))
+            take = same_hue | white
+            if not take.any():
+                break
+            lut = np.arange(n)
+            lut[src[take]] = dst[take]
+            for _ in range(64):  # a highlight joining a region that joins another
+                nxt = lut[lut]
+                if (nxt == lut).all():
+                    break
+                lut = nxt
+            self.rep = lut[self.rep]
+        return self.rep
+
     def scores(self, root: np.ndarray) -> dict[int, float]:
         """Per final region: how clearly it stands apart (cheapest neighbour cost / 2 thresholds)."""
         _, u, v, cost = self._final
@@ -501,7 +605,8 @@ def segment_classical(rgb: np.ndarray, fg: np.ndarray, depth: np.ndarray | None 
     if cues is not None:
         sp = cut_superpixels(sp, fg_s, cues.cut)
     orient = texture_orientation(rgb_s, cfg.orient_window) if cfg.orient_weight else None
-    graph = _Graph(sp, lab, edge, cues, cfg, orient)
+    linear = linear_rgb(rgb_s) if cfg.hue_weight > 0 or cfg.highlight_share > 0 else None
+    graph = _Graph(sp, lab, edge, cues, cfg, orient, linear)
     root = graph.merge_all(cfg.threshold)
     if cfg.absorb_area > 0:
         root = graph.absorb_small(max(cfg.absorb_area * float(fg_s.sum()), 4.0))
@@ -513,6 +618,7 @@ def segment_classical(rgb: np.ndarray, fg: np.ndarray, depth: np.ndarray | None 
                                                 cfg.fragment_cluster_area * float(fg_s.sum()))
     scores = graph.scores(root)
     root = graph.group_repeated(sp)
+    root = graph.absorb_highlights(sp)
     labels = root[sp].astype(np.int32)
     labels[sp == 0] = 0
     if scale < 1.0:

@@ -327,6 +327,9 @@ def depth_foreground(depth: np.ndarray, K=None, seed: int = 0, target: np.ndarra
 # ----------------------------------------------------------------------------- GrabCut
 def grabcut_foreground(rgb: np.ndarray, iterations: int = 5) -> np.ndarray:
     """Prior 4: GrabCut seeded with the border as background and a colour saliency prior."""
+    # k-means++ here and GrabCut's colour models draw from OpenCV's per-thread RNG: without a
+    # fixed seed the same photo got another mask depending on what the thread had done before
+    cv2.setRNGSeed(0)
     h, w = rgb.shape[:2]
     s = min(1.0, WORK_SIDE / max(h, w))
     small = cv2.resize(rgb, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA) if s < 1 else rgb
