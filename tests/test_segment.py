@@ -715,9 +715,20 @@ def test_colour_only_merging_keeps_a_glossy_band_in_its_part():
 def test_highlight_spot_joins_the_part_it_lies_on():
     rgb, gt = _glossy_scene("spot")
     parts = _colour_only_parts(rgb, gt)
-    assert min(_best_ious(gt, parts)) > 0.95
+    assert len(np.unique(parts[gt == 1])) == 1 and min(_best_ious(gt, parts)) > 0.95
     kept_apart = _colour_only_parts(rgb, gt, no_depth_highlight_share=0.0)
     assert len(np.unique(kept_apart[gt == 1])) > 1
+
+
+def test_white_label_on_a_grey_part_is_no_highlight():
+    """A grey part has no hue to tell a highlight from a white label or button on it."""
+    rng = np.random.default_rng(0)
+    rgb = np.clip(100 + rng.integers(-2, 3, (64, 64, 3)), 0, 255).astype(np.uint8)
+    rgb[28:36, 28:36] = 250
+    gt = np.ones((64, 64), np.int32)
+    gt[28:36, 28:36] = 2
+    parts = _colour_only_parts(rgb, gt)
+    assert parts[32, 32] != parts[5, 5] and min(_best_ious(gt, parts)) > 0.7
 
 
 def test_grabcut_foreground_is_the_same_whatever_opencv_drew_before():

@@ -102,8 +102,9 @@ class ClassicalConfig:
     chromatic_saturation: float = 0.06  # below it (both regions) hue is noise: Lab distance only
     no_depth_hue_weight: float = 0.6
     # a highlight region: at most highlight_area of the neighbour that holds highlight_share of
-    # its outline, of that neighbour's hue (within highlight_hue_deg) or white and brighter,
-    # joins it (colour-only, after grouping); highlight_share 0 disables (the default with depth)
+    # its outline, of that neighbour's hue (within highlight_hue_deg), or white and brighter
+    # than a coloured neighbour (a white logo on a grey or black part stays), joins it
+    # (colour-only, after grouping); highlight_share 0 disables (the default with depth)
     highlight_share: float = 0.0
     highlight_area: float = 0.05
     highlight_hue_deg: float = 20.0
@@ -511,8 +512,9 @@ class _Graph:
 
     def absorb_highlights(self, sp: np.ndarray) -> np.ndarray:
         """Regions (after grouping) that are small beside the neighbour holding most of their
-        outline and are of its hue, or white and brighter than it, join it: a highlight on a
-        glossy part, which the merging keeps apart by its lightness and saturation. Rounds
+        outline and are of its hue, or white and brighter than it while it is coloured, join
+        it: a highlight on a glossy part, which the merging keeps apart by its lightness and
+        saturation (a grey part gives no hue to tell a highlight from a white label). Rounds
         until none is left; needs the linear RGB sums (returns rep unchanged without them)."""
         cfg = self.cfg
         if cfg.highlight_share <= 0 or self.node.shape[1] <= 7:
@@ -541,7 +543,8 @@ class _Graph:
             mean = rgb / np.maximum(area, 1.0)[:, None]
             same_hue = (sat[src] > cfg.chromatic_saturation) & (sat[dst] > cfg.chromatic_saturation) \
                 & (_hue_degrees(perp, chroma, src, dst) <= cfg.highlight_hue_deg)
-            white = (sat[src] <= cfg.chromatic_saturation) & (mean[src].min(1) > mean[dst].max(1))
+            white = (sat[src] <= cfg.chromatic_saturation) & (sat[dst] > cfg.chromatic_saturation) \
+                & (mean[src].min(1) > mean[dst].max(1))
             take = same_hue | white
             if not take.any():
                 break
