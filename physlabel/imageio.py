@@ -9,7 +9,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from PIL import Image, UnidentifiedImageError
+from PIL import Image, ImageOps, UnidentifiedImageError
 
 from physlabel.errors import ItemError
 
@@ -30,6 +30,16 @@ class LoadedImage:
     @property
     def size(self) -> tuple[int, int]:
         return self.rgb.shape[1], self.rgb.shape[0]
+
+
+def _exif_orientation(im: Image.Image) -> int:
+    """The EXIF orientation tag (1 = as stored; 2-8 = mirrored and/or turned), 1 when absent
+    or unreadable."""
+    try:
+        value = im.getexif().get(0x0112, 1)
+    except (OSError, SyntaxError, ValueError):
+        return 1
+    return value if isinstance(value, int) and 1 <= value <= 8 else 1
 
 
 def _png_bit_depth(data: bytes) -> int:
@@ -65,6 +75,15 @@ def load_image(path: str | Path, *, max_pixels: int = MAX_PIXELS, data: bytes | 
         raise ItemError(f"image {path.name} is unreadable or truncated ({exc})") from None
     fmt, mode = im.format, im.mode
     reusable = (fmt, mode) in _REUSABLE and _png_bit_depth(data) == 8
+    if _exif_orientation(im) != 1:
+        # a phone photo stored sideways with an EXIF orientation tag: OpenCV's decoder turns
+        # it upright and PIL's (as `datasets` reads shards) does not, so the pixels are turned
+        # here, as every viewer shows them, and stored re-encoded without the tag
+        try:
+            im = ImageOps.exif_transpose(im)
+        except (OSError, SyntaxError, ValueError) as exc:
+            raise ItemError(f"image {path.name} has an unreadable EXIF orientation ({exc})") from None
+        reusable = False
     alpha = None
     if mode in ("RGBA", "LA", "PA") or (mode == "P" and "transparency" in im.info):
         rgba = im.convert("RGBA")

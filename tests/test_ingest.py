@@ -133,3 +133,37 @@ def test_cli_errors_are_one_line(cli_run, tmp_path):
     assert result.output.strip().count("\n") == 0 and "is not a folder" in result.output
     result = cli_run("status", tmp_path / "nowhere", ok=False)
     assert result.exit_code == 2 and "not a physlabel workspace" in result.output
+
+
+def test_sideways_phone_photo_is_stored_upright_for_every_reader(tmp_path):
+    """A JPEG whose EXIF orientation says "turn 90°" (as phones write): OpenCV's decoder
+    turns it and PIL's does not, so the record said 320x240 while segment's maps were
+    240x320 and the shards paired unturned JPEG bytes with turned maps."""
+    from PIL import Image
+
+    from physlabel.imageio import load_image, read_label_png, read_rgb
+    from physlabel.segment.stage import segment
+
+    stored = np.zeros((240, 320, 3), np.uint8)
+    stored[:, :160] = (200, 40, 40)  # the red half is on the left as stored
+    stored[:, 160:] = (40, 40, 200)
+    stored[100:140] = 230
+    exif = Image.Exif()
+    exif[0x0112] = 6  # shown turned 90° clockwise: the red half on top
+    (tmp_path / "src" / "phone").mkdir(parents=True)
+    Image.fromarray(stored).save(tmp_path / "src" / "phone" / "000.jpg", exif=exif.tobytes(), quality=95)
+    upright = np.rot90(stored, -1)
+    loaded = load_image(tmp_path / "src" / "phone" / "000.jpg")
+    assert loaded.size == (240, 320) and loaded.reencoded
+    assert np.abs(loaded.rgb.astype(int) - upright).mean() < 4  # JPEG noise only
+
+    report, ws = _ingest(tmp_path / "src", tmp_path / "ws")
+    view = ws.object_record("phone")["views"][0]
+    assert (view["width"], view["height"]) == (240, 320)
+    image = ws.object_file("phone", view["image"])
+    with Image.open(image) as im:  # as `datasets` and other PIL readers decode the shards
+        assert np.array_equal(np.asarray(im.convert("RGB")), read_rgb(image))
+        assert im.getexif().get(0x0112, 1) == 1
+    segment(ws, progress=False)
+    entry = ws.read_record("segment", "phone")["views"]["000"]
+    assert read_label_png(ws.object_file("phone", entry["parts"])).shape == (320, 240)
