@@ -264,12 +264,17 @@ def open_shard(path: str | Path) -> Shard:
     return shard
 
 
-def checked_shards(files: Iterable[str | Path]) -> list[Path]:
-    """The files, each opened once so that one with a damaged footer stops the command
-    (ShardError naming it) before any work starts."""
+def checked_shards(files: Iterable[str | Path], columns: Iterable[str] = ()) -> list[Path]:
+    """The files, each opened once so that one with a damaged footer, or without one of
+    `columns`, stops the command (ShardError naming it) before any work starts."""
     files = [Path(p) for p in files]
+    needed = list(columns)
     for path in files:
-        open_shard(path)
+        names = set(open_shard(path).schema_arrow.names)
+        missing = [c for c in needed if c not in names]
+        if missing:
+            raise ShardError(f"shard {path} has no column {', '.join(missing)}: not one `physlabel rasterize` "
+                             "wrote, or cut down since")
     return files
 
 

@@ -216,3 +216,31 @@ def test_train_config_checks_its_own_ranges():
         TrainConfig().replace(lr=0.0)
     with pytest.raises(UserError, match="multiple of the 14"):
         TrainConfig(crop=30)
+
+
+def _copy_shards(src: Path, dest: Path, edit_validation) -> Path:
+    """The shards of `src` in `dest`, the validation file rewritten by edit_validation(table)."""
+    import pyarrow.parquet as pq
+
+    dest.mkdir(parents=True)
+    for f in src.glob("*.parquet"):
+        table = pq.read_table(f)
+        pq.write_table(edit_validation(table) if f.name.startswith("validation") else table, dest / f.name)
+    return dest
+
+
+def test_a_shard_without_a_needed_column_is_one_line_naming_it(small_shards, tmp_path):
+    data = _copy_shards(small_shards, tmp_path / "data", lambda t: t.drop_columns(["image"]))
+    cfg = TrainConfig(crop=28, epochs=1, num_workers=0, progress=False)
+    with pytest.raises(UserError, match=r"validation-.*has no column image"):
+        train(data, tmp_path / "run", model_config=CONFIGS["tiny"], train_config=cfg)
+
+
+def test_an_empty_validation_split_is_not_reported_as_a_perfect_score(small_shards, tmp_path):
+    data = _copy_shards(small_shards, tmp_path / "data", lambda t: t.slice(0, 0))
+    lines: list[str] = []
+    cfg = TrainConfig(crop=28, epochs=1, num_workers=0, progress=False, lr=1e-3)
+    last = train(data, tmp_path / "run", model_config=CONFIGS["tiny"], train_config=cfg, report=lines.append)
+    assert "val_nmae" not in last and "val_loss" not in last and last["val_pixels"] == 0  # it was 0.0000
+    assert any("not validated" in line for line in lines)
+    assert checkpoint_dir(tmp_path / "run", "best") is not None  # chosen by train loss

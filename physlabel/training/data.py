@@ -35,6 +35,7 @@ from physlabel.training.normalise import log_mass, normalise_maps
 # Columns decode_row needs plus identity and mass; K/c2w/material names are not read.
 COLUMNS = ["image", "label_index", "object_id", "view", "split", "part_id", "material_id", "mass_kg",
            *shards.PROPERTIES]
+REQUIRED_COLUMNS = [c for c in COLUMNS if c not in ("split", "mass_kg")]  # split and mass may be absent
 
 
 def resolve_shard_dir(path: str | Path) -> Path:
@@ -47,7 +48,7 @@ def resolve_shard_dir(path: str | Path) -> Path:
 
 
 def split_files(data_dir: Path, split: str) -> list[Path]:
-    return shards.checked_shards(shards.shard_files(data_dir, split))
+    return shards.checked_shards(shards.shard_files(data_dir, split), REQUIRED_COLUMNS)
 
 
 def count_rows(files: list[Path]) -> int:

@@ -127,6 +127,8 @@ def _validate(runner: _Runner, loader, baseline: dict[str, float] | None, cfg: T
             if baseline:
                 m_base += float((baseline["log_mass"] - lm[has]).abs().sum())
             m_n += int(has.sum())
+    if not float(count.sum()):  # no validation row, or none labelled: nothing was measured, never "0.0"
+        return {"val_pixels": 0.0}
     res: dict[str, float] = {"val_loss": loss_sum / max(1, batches)}
     scale = {"friction": ("friction_ade", 1.0), "hardness": ("hardness_ade", 1.0),
              "youngs_modulus": ("youngs_modulus_alde", math.log(10)), "density": ("density_alde", math.log(10))}
@@ -308,6 +310,8 @@ def train(shards: str | Path, out: str | Path, *, model_config: ModelConfig, tra
             msg = f"epoch {epoch}: train loss {rec['train_loss']:.4f}, {epoch_time:.1f} s"
             if "val_nmae" in rec:
                 msg += f", val nMAE {rec['val_nmae']:.4f} (constant baseline {rec['baseline_nmae']:.4f})"
+            elif val_ds is not None:
+                msg += f", not validated: the {cfg.val_split} split has no labelled pixel (best checkpoint by train loss)"
             report(msg)
         last = rec
     if world > 1:
