@@ -22,6 +22,7 @@ from physlabel.fsutil import atomic_write_bytes
 from physlabel.ingest import ingest
 from physlabel.physics import part_physics
 from physlabel.review import corrections as rc
+from physlabel.review import media
 from physlabel.review.data import queue
 from physlabel.review.export import export
 from physlabel.review.server import make_server
@@ -296,6 +297,23 @@ def test_export_writes_pages_whose_links_all_resolve_on_disk(tmp_path, cli_run):
                                                                            for p in (1, 2)}
     with pytest.raises(UserError, match="inside the workspace"):
         export(ws, ws.root / "pages")
+
+
+def test_exported_panels_are_named_by_what_they_hold(tmp_path):
+    """A panel the query saved as PNG (--panel-format png --save-panels) was exported as
+    .jpg; the page links each panel by its real format, and the file is that format."""
+    ws = labelled_ws(tmp_path)
+    composed, _ = media.panel_image(ws, "obj00", "000", 1)
+    png = cv2.imencode(".png", cv2.imdecode(np.frombuffer(composed, np.uint8), cv2.IMREAD_COLOR))[1].tobytes()
+    (ws.object_dir("obj00") / "query").mkdir(exist_ok=True)
+    (ws.object_dir("obj00") / "query" / "000_p1.png").write_bytes(png)
+    out = tmp_path / "export"
+    export(ws, out, progress=False)
+    data = json.loads((out / "objects" / "obj00.html").read_text().split("application/json>")[1].split("</script>")[0])
+    panels = {p["key"]: p["panel"] for p in data["parts"]}
+    assert panels["000:1"].endswith("000_p1.png") and panels["000:2"].endswith("000_p2.jpg")
+    assert (out / "objects" / panels["000:1"]).resolve().read_bytes() == png
+    assert (out / "objects" / panels["000:2"]).resolve().read_bytes()[:3] == b"\xff\xd8\xff"  # JPEG
 
 
 # --- shards that present themselves ----------------------------------------------------------

@@ -30,10 +30,11 @@ def export(ws: Workspace, out: str | Path, *, progress: bool = False) -> dict[st
             counts["views"] += 1
         for p in object_parts(ws, object_id)[0]:
             try:
-                data, _ = media.panel_image(ws, object_id, p.view, p.part)
+                data, mime = media.panel_image(ws, object_id, p.view, p.part)
             except ItemError:  # a part the segmentation no longer has: its page says so
                 continue
-            atomic_write_bytes(out / "media" / object_id / "panels" / f"{p.view}_p{p.part}.jpg", data)
+            suffix = ".png" if mime == "image/png" else ".jpg"  # the name the page links (media.panel_suffix)
+            atomic_write_bytes(out / "media" / object_id / "panels" / f"{p.view}_p{p.part}{suffix}", data)
             counts["panels"] += 1
         counts["objects"] += 1
         if progress:

@@ -56,13 +56,27 @@ def outlines(parts: np.ndarray) -> dict[int, str]:
     return out
 
 
+def _saved_panel(ws: Workspace, object_id: str, view: str, part: int) -> Path | None:
+    for ext in (".jpg", ".png"):
+        saved = ws.object_dir(object_id) / "query" / f"{view}_p{int(part)}{ext}"
+        if saved.is_file():
+            return saved
+    return None
+
+
+def panel_suffix(ws: Workspace, object_id: str, view: str, part: int) -> str:
+    """The file suffix of panel_image's bytes: .png for a panel the query saved as PNG
+    (--panel-format png --save-panels), else .jpg (saved or composed as JPEG)."""
+    saved = _saved_panel(ws, object_id, view, part)
+    return saved.suffix if saved is not None else ".jpg"
+
+
 def panel_image(ws: Workspace, object_id: str, view: str, part: int) -> tuple[bytes, str]:
     """The three-panel query image of one part: the one the query saved (--save-panels),
     else composed again the same way at the query's panel size."""
-    for ext, mime in ((".jpg", "image/jpeg"), (".png", "image/png")):
-        saved = ws.object_dir(object_id) / "query" / f"{view}_p{int(part)}{ext}"
-        if saved.is_file():
-            return saved.read_bytes(), mime
+    saved = _saved_panel(ws, object_id, view, part)
+    if saved is not None:
+        return saved.read_bytes(), MIME[saved.suffix]
     entry = ((ws.read_record("segment", object_id) or {}).get("views") or {}).get(view)
     if not entry or entry.get("status") != "ok":
         raise ItemError(f"{object_id}: view {view} is not segmented")

@@ -91,7 +91,8 @@ def object_page(ws: Workspace, object_id: str, *, live: bool, reviewer: str | No
         "parts": [{"key": p.key, "view": p.view, "part": p.part, "track": p.track, "answer": p.answer,
                    "composite": p.composite, "vote": p.vote, "human": p.human, "final": p.final,
                    "doubt": p.doubt, "reasons": p.reasons,
-                   "panel": f"../media/{object_id}/panels/{p.view}_p{p.part}.jpg"} for p in infos]}
+                   "panel": f"../media/{object_id}/panels/{p.view}_p{p.part}"
+                            f"{media.panel_suffix(ws, object_id, p.view, p.part)}"} for p in infos]}
     views_html = []
     for view in record["views"]:
         parts = media.part_map(ws, object_id, view["name"])

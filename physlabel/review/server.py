@@ -27,7 +27,7 @@ log = logging.getLogger(__name__)
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 MAX_BODY = 64 * 1024
 _VIEW = re.compile(r"^/media/([^/]+)/views/([^/]+?)(\.[A-Za-z]+)$")
-_PANEL = re.compile(r"^/media/([^/]+)/panels/([^/]+)_p(\d+)\.jpg$")
+_PANEL = re.compile(r"^/media/([^/]+)/panels/([^/]+)_p(\d+)\.(?:jpg|png)$")
 _OBJECT = re.compile(r"^/objects/([^/]+)\.html$")
 
 
