@@ -9,7 +9,7 @@ from physlabel.workspace import Workspace
 @click.command("review")
 @click.argument("ws", type=click.Path(file_okay=False))
 @click.option("--host", default="127.0.0.1", show_default=True,
-              help="Address to listen on (loopback by default: the page writes to the workspace).")
+              help="Address to listen on, IPv4 or IPv6 (loopback by default: the page writes to the workspace).")
 @click.option("--port", type=click.IntRange(0, 65535), default=8765, show_default=True,
               help="Port to listen on (0 = any free port).")
 @click.option("--reviewer", default=None, help="Name stored with your corrections (the page can change it).")

@@ -261,7 +261,29 @@ def test_port_in_use_is_one_line(tmp_path, cli_run):
     with Served(ws) as s:
         port = s.server.server_address[1]
         result = cli_run("review", ws.root, "--port", port, ok=False)
-    assert result.exit_code == 2 and "choose another with --port" in result.output and "Traceback" not in result.output
+    assert result.exit_code == 2 and "choose another --host or --port" in result.output and "Traceback" not in result.output
+
+
+def _ipv6_loopback() -> bool:
+    import socket
+
+    try:
+        with socket.socket(socket.AF_INET6) as probe:
+            probe.bind(("::1", 0))
+        return True
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not _ipv6_loopback(), reason="this machine has no IPv6 loopback")
+def test_the_server_listens_on_ipv6_loopback(tmp_path):
+    """--host ::1, a loopback address the server accepts, failed to bind (an IPv4 socket)."""
+    ws = labelled_ws(tmp_path, n=1)
+    with Served(ws, host="::1") as s:
+        assert s.url.startswith("http://[::1]:")
+        status, page, _ = s.get("index.html")
+        assert status == 200 and b"obj00" in page
+        assert s.get("index.html", headers={"Host": "evil.example"})[0] == 403
 
 
 # --- static export ---------------------------------------------------------------------------

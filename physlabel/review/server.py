@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import re
+import socket
 from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
@@ -120,6 +121,8 @@ class ReviewServer(ThreadingHTTPServer):
 
     def __init__(self, ws: Workspace, host: str = "127.0.0.1", port: int = 8765, reviewer: str | None = None):
         self.ws, self.reviewer = ws, reviewer
+        # the socket's family follows the address: --host ::1 needs an IPv6 socket
+        self.address_family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
         super().__init__((host, port), ReviewHandler)
 
     @property
@@ -152,7 +155,10 @@ class ReviewHandler(BaseHTTPRequestHandler):
         bound = self.server.server_address[0]
         if bound not in ("127.0.0.1", "::1"):
             return True  # the user chose to listen elsewhere (--host)
-        host = (self.headers.get("Host") or "").rsplit(":", 1)[0].strip("[]")
+        try:  # "127.0.0.1:8765", "[::1]:8765", "localhost"
+            host = urlsplit("//" + (self.headers.get("Host") or "")).hostname
+        except ValueError:
+            return False
         return host in LOOPBACK
 
     def do_GET(self) -> None:
@@ -221,4 +227,4 @@ def make_server(ws: Workspace, host: str = "127.0.0.1", port: int = 8765, review
     try:
         return ReviewServer(ws, host, port, reviewer)
     except OSError as exc:
-        raise UserError(f"cannot listen on {host}:{port} ({exc.strerror or exc}); choose another with --port") from None
+        raise UserError(f"cannot listen on {host}:{port} ({exc.strerror or exc}); choose another --host or --port") from None
