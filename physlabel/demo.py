@@ -39,6 +39,18 @@ class DemoConfig:
     predict_views: int = 4
 
 
+def _check_held_out(cfg: DemoConfig) -> None:
+    """The demo evaluates on held-out objects: refuse, before any work, a corpus whose
+    objects all fall in the train split (it failed at eval, after every other step)."""
+    from physlabel.synth.corpus import split_of
+
+    if any(split_of(cfg.seed, i) != "train" for i in range(cfg.objects)):
+        return
+    enough = next(n for n in range(cfg.objects + 1, cfg.objects + 100) if split_of(cfg.seed, n - 1) != "train")
+    raise UserError(f"with --seed {cfg.seed} all {cfg.objects} objects fall in the train split, so nothing is "
+                    f"held out to evaluate; use --objects {enough} or more")
+
+
 def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(), *, echo: Callable[[str], None] = log.info,
              progress: bool = True) -> Path:
     from physlabel.evaluate import evaluate_shards, markdown_table
@@ -56,6 +68,7 @@ def run_demo(out: str | Path, cfg: DemoConfig = DemoConfig(), *, echo: Callable[
     from physlabel.training.loop import train
     from physlabel.workspace import Workspace
 
+    _check_held_out(cfg)
     out = Path(out)
     src, ws_path, run, pred_dir = out / "synth", out / "ws", out / "run", out / "predictions"
     timings: dict[str, float] = {}

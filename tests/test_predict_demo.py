@@ -321,3 +321,15 @@ def test_a_diverging_training_stops_and_a_broken_checkpoint_predicts_nothing(run
     results = predict_images([tmp_path / "good.png"], broken, tmp_path / "out", device="cpu", progress=False)
     assert "are not finite numbers (NaN or inf): the checkpoint is broken" in results[0]["error"]
     assert not (tmp_path / "out" / "good").exists()
+
+
+def test_demo_with_no_held_out_object_stops_before_any_work(tmp_path, cli_run):
+    """--objects 2 (seed 0) puts both objects in the train split: the demo ran every step
+    and then failed at eval; it now says so at once, with a count that works."""
+    from physlabel.synth.corpus import split_of
+
+    assert {split_of(0, 0), split_of(0, 1)} == {"train"}
+    result = cli_run("demo", tmp_path / "demo", "--objects", "2", "-q", ok=False)
+    assert result.exit_code == 2 and "nothing is held out" in result.output and "--objects 3" in result.output
+    assert not (tmp_path / "demo").exists()
+    assert split_of(0, 2) != "train"  # the suggested count does hold one out
