@@ -764,3 +764,23 @@ def test_material_purity_charges_only_parts_that_mix_materials():
     missed = one_wood.copy()
     missed[:, 0] = 0  # ten wood pixels left out of the object
     assert _material_purity(gt, missed, record) == (80, 90)
+
+
+def test_a_view_that_could_not_be_read_is_retried_next_run(tmp_path):
+    """A view image missing from disk (an I/O failure, unlike a bad image) keeps the object's
+    record as incomplete, so the next run tries it again; it used to stay "done" with the
+    view failed for good, even after the file was back."""
+    ws = _workspace(tmp_path, n=1, views=2)
+    (object_id,) = ws.object_ids()
+    image = ws.object_file(object_id, ws.object_record(object_id)["views"][0]["image"])
+    kept = image.read_bytes()
+    image.unlink()
+    report = segment(ws, progress=False)
+    assert report.counts["partial"] == 1 and report.exit_code == 1
+    record = ws.read_record("segment", object_id)
+    assert "could not be read" in record["incomplete"] and record["views"]["001"]["status"] == "ok"
+    image.write_bytes(kept)
+    assert segment(ws, progress=False).counts["done"] == 1
+    record = ws.read_record("segment", object_id)
+    assert "incomplete" not in record and {v["status"] for v in record["views"].values()} == {"ok"}
+    assert segment(ws, progress=False).counts["skipped"] == 1

@@ -64,13 +64,18 @@ def view_foreground(ws: Workspace, object_id: str, view: dict, rgb: np.ndarray,
     return estimate_foreground(rgb, depth, view.get("K"), target=target), "estimated"
 
 
+class UnreadableView(ItemError):
+    """The view's image could not be read from disk (missing, no permission, I/O error): unlike
+    a bad image it may read next time, so its object's record is kept as incomplete."""
+
+
 def segment_view(ws: Workspace, object_id: str, view: dict, cfg: SegmentConfig, backend,
                  look_at: np.ndarray | None = None) -> tuple[dict, np.ndarray, np.ndarray]:
     name = view["name"]
     try:
         rgb = read_rgb(ws.object_file(object_id, view["image"]))
     except OSError as exc:
-        raise ItemError(f"image of view {name} is unreadable ({exc.strerror or exc})") from None
+        raise UnreadableView(f"image of view {name} is unreadable ({exc.strerror or exc})") from None
     except ItemError as exc:
         raise ItemError(f"image of view {name} is unreadable ({exc})") from None
     if float(rgb.reshape(-1, 3).std(0).max()) < 1.0:
@@ -145,7 +150,7 @@ class SegmentStage:
         record = ws.object_record(object_id)
         backend = get_backend(self.cfg)
         views: dict[str, dict] = {}
-        previews = []
+        previews, unread = [], []
         look_at = look_at_point([v.get("c2w") for v in record.get("views", [])])
         for view in record.get("views", []):
             try:
@@ -153,6 +158,8 @@ class SegmentStage:
                 previews.append((view["name"], rgb, parts))
             except ItemError as exc:
                 entry = {"status": "failed", "reason": str(exc)}
+                if isinstance(exc, UnreadableView):
+                    unread.append(str(exc))
             views[view["name"]] = entry
         if not previews:
             reasons = sorted({v["reason"] for v in views.values()})
@@ -162,7 +169,10 @@ class SegmentStage:
 
             write_preview(ws.object_dir(object_id) / "segment" / "preview.png", previews)
         cfg = self.config()
-        return {"views": views, "backend": cfg["backend"], "params": cfg}
+        out = {"views": views, "backend": cfg["backend"], "params": cfg}
+        if unread:  # kept for the views that worked; the next run tries the object again
+            out["incomplete"] = f"{len(unread)} view(s) could not be read: {unread[0]}"
+        return out
 
     def prune(self, ws: Workspace, object_id: str, produced: dict[str, Any]) -> None:
         """Once the new record is written: remove the view maps it does not name (an

@@ -73,7 +73,8 @@ class StageReport:
             top = "; ".join(f"{n}x {r}" for r, n in self.reasons.most_common(3))
             text += f"\n  failures: {top}"
         if self.kinds[TRANSIENT]:
-            text += f"\n  {self.kinds[TRANSIENT]} objects failed on the model server; rerun when it answers"
+            text += (f"\n  {self.kinds[TRANSIENT]} objects failed for a reason that may pass (the model server, "
+                     "a file that could not be read); rerun to try them again")
         if self.kinds[UNEXPECTED]:
             text += f"\n  {self.kinds[UNEXPECTED]} objects hit an unexpected error (a bug; -vv shows the traceback)"
         return text
