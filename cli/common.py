@@ -8,6 +8,7 @@ import click
 
 from physlabel.stages.report import StageReport
 
+
 class FiniteFloatRange(click.FloatRange):
     """click's FloatRange, refusing nan and inf too (they pass its comparisons, and a NaN
     learning rate or threshold only fails deep inside a run, or in the JSON it writes)."""

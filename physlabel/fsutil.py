@@ -13,7 +13,7 @@ import os
 import stat
 import tempfile
 from pathlib import Path
-from typing import Any, BinaryIO, Callable, Iterator
+from typing import Any, BinaryIO, Callable, Iterable, Iterator
 
 from physlabel.errors import ItemError, UserError
 
@@ -83,6 +83,13 @@ def _bytes_or_none(path: Path) -> bytes | None:
         return path.read_bytes()
     except FileNotFoundError:
         return None
+
+
+def names_in(entries: Iterable[dict[str, Any]], keys: Iterable[str]) -> set[str]:
+    """The file names (last path component) a record's entries give under `keys`: what
+    prune_unnamed must keep."""
+    keys = tuple(keys)
+    return {Path(entry[key]).name for entry in entries for key in keys if entry.get(key)}
 
 
 def prune_unnamed(folder: Path, named: set[str], ours: Callable[[str], bool] = lambda name: True) -> None:

@@ -12,7 +12,6 @@ region and its grip force, preprocessing, flags).
 """
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from physlabel.errors import ItemError, UserError
-from physlabel.fsutil import printable, prune_unnamed, read_inside, write_beside
+from physlabel.fsutil import names_in, printable, prune_unnamed, read_inside, write_beside
 from physlabel.holdout import split_of
 from physlabel.imageio import ids_in, load_depth, load_image, load_mask, read_label_png, write_label_png
 from physlabel.material_table import MaterialTable
@@ -177,8 +177,7 @@ def _ingest_view(ws: Workspace, obj: SourceObject, view: SourceView, gt_ids: set
 def prune_views(ws: Workspace, object_id: str, record: dict[str, Any]) -> None:
     """Once the object's new record is written: remove the view files it does not name
     (those of the record it replaced, or of a re-ingest that was killed)."""
-    named = {Path(v[key]).name for v in record.get("views", []) for key in ("image", "mask", "depth", "gt_parts")
-             if v.get(key)}
+    named = names_in(record.get("views", []), ("image", "mask", "depth", "gt_parts"))
     prune_unnamed(ws.object_dir(object_id) / "views", named)
 
 

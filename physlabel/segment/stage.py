@@ -2,13 +2,12 @@
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from physlabel.errors import ItemError, UserError
-from physlabel.fsutil import prune_unnamed, write_beside
+from physlabel.fsutil import names_in, prune_unnamed, write_beside
 from physlabel.identity import model_identity
 from physlabel.imageio import load_depth, load_mask, read_rgb, write_label_png
 from physlabel.segment.classical import ClassicalConfig, segment_classical
@@ -177,7 +176,7 @@ class SegmentStage:
     def prune(self, ws: Workspace, object_id: str, produced: dict[str, Any]) -> None:
         """Once the new record is written: remove the view maps it does not name (an
         earlier result's, or those of a redo that was killed)."""
-        named = {Path(v[key]).name for v in produced.get("views", {}).values() for key in ("parts", "foreground") if v.get(key)}
+        named = names_in(produced.get("views", {}).values(), ("parts", "foreground"))
         prune_unnamed(ws.object_dir(object_id) / "segment", named, lambda name: ".parts." in name or ".fg." in name)
 
 
