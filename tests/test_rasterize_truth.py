@@ -63,13 +63,22 @@ def test_object_that_failed_is_written_once_its_input_is_back(tmp_path):
     assert _shard_bytes(ws) == before
 
 
+def _shard_files_written(ws):
+    """name -> (inode, mtime): an atomic rewrite gives a new inode even for the same bytes."""
+    return {p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in shard_files(ws.root / "shards" / "data")}
+
+
 def test_object_that_fails_again_is_failed_again_with_its_reason(tmp_path):
     ws = _workspace(tmp_path)
     _view_file(ws, "obj00", "001", "image").unlink()
     rasterize(ws, progress=False)
+    written = _shard_files_written(ws)
     again = rasterize(ws, progress=False)
     assert again.counts["failed"] == 1
     assert any("001.png" in reason for reason in again.reasons)
+    # tried again, it failed again: its shard, which holds the others, is left as it was
+    assert _shard_files_written(ws) == written
+    assert again.counts["skipped"] == 2 and again.counts["done"] == 0
     state = _rasterize_status(ws)
     assert state["failed"] == 1 and state["done"] == 2 and "001.png" in state["failures"]["obj00"]
     # the dataset card counts the objects its shards hold, not the ones planned

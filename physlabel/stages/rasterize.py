@@ -4,7 +4,8 @@ The shard plan is fixed before any work (objects sorted by id, grouped by split,
 `shard_size` rows a file, an object never split across files unless it alone is larger),
 so file names and contents do not depend on workers or on where a previous run stopped.
 Each shard carries a fingerprint of its inputs; a rerun rewrites only missing or stale
-shards and those written without an object of their plan (it failed: it gets another try).
+shards, and those written without an object of their plan (it failed) once that object,
+tried again first, now succeeds.
 Memory is bounded by one row group of rows.
 """
 from __future__ import annotations
@@ -257,19 +258,22 @@ def _shard_fingerprint(path: Path) -> str | None:
     return meta.get(FINGERPRINT_KEY.encode(), b"").decode()
 
 
-def _shard_object_ids(path: Path) -> set[str]:
+def _shard_object_ids(path: Path) -> set[str] | None:
     """The objects the shard holds (one small column read): its plan's objects that failed
-    when it was written are not among them."""
+    when it was written are not among them. None: a damaged file, nothing usable in it."""
     try:
         return set(pq.read_table(path, columns=["object_id"]).column("object_id").to_pylist())
-    except Exception:  # a damaged file holds nothing usable and is rewritten
-        return set()
+    except Exception:
+        return None
 
 
-def _shard_is_current(path: Path, fingerprint: str, objects: list[str]) -> bool:
-    """Written from the current inputs and holding every object of its plan: a shard written
-    while some of them failed is rewritten, so that they get another try."""
-    return _shard_fingerprint(path) == fingerprint and _shard_object_ids(path) == set(objects)
+def _objects_held_current(path: Path, shard: dict[str, Any]) -> set[str] | None:
+    """The objects of the plan the shard holds, when it was written from the current inputs;
+    None: it must be written (missing, stale, damaged, or holding others)."""
+    if _shard_fingerprint(path) != shard["fingerprint"]:
+        return None
+    present = _shard_object_ids(path)
+    return present if present is not None and present <= set(shard["objects"]) else None
 
 
 def default_threads() -> int:
@@ -313,14 +317,23 @@ def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress:
     try:
         for shard in plan["shards"]:
             path = data_dir / shard["file"]
-            if not force and _shard_is_current(path, shard["fingerprint"], shard["objects"]):
-                report.counts[SKIPPED] += len(shard["objects"])
-                held = list(shard["objects"])
+            present = None if force else _objects_held_current(path, shard)
+            # an object the current shard lacks failed when it was written: it gets another
+            # try first, and the shard is rewritten only when one now succeeds (one that
+            # fails for good does not cost its shard's other objects a rewrite every run)
+            retried = {o: _paint_object(ws, config, physics, o) for o in shard["objects"]
+                       if present is not None and o not in present}
+            if present is not None and all(outcome.status == FAILED for outcome, _ in retried.values()):
+                report.counts[SKIPPED] += len(present)
+                for outcome, _ in retried.values():
+                    report.add(outcome)
+                held = [o for o in shard["objects"] if o in present]
                 written = pq.ParquetFile(path).metadata.num_rows
                 bar.update(shard["rows"])
             else:
                 held = []  # the objects that make it into the shard (a failed one does not)
-                written = write_shard(path, _shard_rows(ws, shard, config, physics, report, bar, pool, ahead, held),
+                rows = _shard_rows(ws, shard, config, physics, report, bar, pool, ahead, held, retried)
+                written = write_shard(path, rows,
                                       row_group_size=config.row_group_size, color=config.color_column,
                                       extra_metadata={FINGERPRINT_KEY: shard["fingerprint"],
                                                       **shard_metadata(workspace_holdout(ws.info))})
@@ -344,14 +357,21 @@ def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress:
     return report
 
 
+def _paint_object(ws: Workspace, config: RasterizeConfig, physics: PhysicsCache, object_id: str) -> tuple[Outcome, Any]:
+    """(outcome, (rows, views left out)) of one object; a failure is recorded."""
+    return run_item(ws, "rasterize", object_id,
+                    lambda: _object_rows(ws, object_id, resolve_source(ws, object_id, config.labels),
+                                         physics, config.color_column))
+
+
 def _shard_rows(ws: Workspace, shard: dict[str, Any], config: RasterizeConfig, physics: PhysicsCache,
                 report: RasterizeReport, bar: tqdm, pool: ThreadPoolExecutor | None, ahead: int,
-                held: list[str]) -> Iterator[dict[str, Any]]:
-    """The rows of the shard's objects in plan order; `held` gets the ids of those written."""
+                held: list[str], painted: dict[str, tuple[Outcome, Any]]) -> Iterator[dict[str, Any]]:
+    """The rows of the shard's objects in plan order; `held` gets the ids of those written;
+    `painted`: objects already painted this run."""
     def object_rows(object_id: str) -> tuple[str, Outcome, Any]:
-        return object_id, *run_item(ws, "rasterize", object_id,
-                                    lambda: _object_rows(ws, object_id, resolve_source(ws, object_id, config.labels),
-                                                         physics, config.color_column))
+        done = painted.pop(object_id, None)  # popped: its rows are held no longer than needed
+        return object_id, *(done or _paint_object(ws, config, physics, object_id))
 
     # Objects are painted ahead on the pool and their rows come back in plan order.
     for object_id, outcome, result in map_ordered(pool, object_rows, shard["objects"], ahead=ahead):
@@ -371,7 +391,7 @@ def current_shard_objects(ws: Workspace, config: RasterizeConfig) -> tuple[set[s
     its shard was written is in neither."""
     plan, excluded = plan_shards(ws, config)
     data_dir = ws.root / "shards" / "data"
-    held = {path.name: _shard_object_ids(path) for path in shard_files(data_dir)}
+    held = {path.name: _shard_object_ids(path) or set() for path in shard_files(data_dir)}
     current = {o for shard in plan["shards"] if _shard_fingerprint(data_dir / shard["file"]) == shard["fingerprint"]
                for o in held.get(shard["file"], set()) & set(shard["objects"])}
     written = set().union(*held.values())
