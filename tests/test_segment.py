@@ -720,6 +720,21 @@ def test_highlight_spot_joins_the_part_it_lies_on():
     assert len(np.unique(kept_apart[gt == 1])) > 1
 
 
+def test_colour_only_fragment_joins_a_part_a_little_off_its_colour_not_a_clearly_other_one():
+    """Without depth a fragment (1 % of the object) a little off its part's colour joins it
+    (it stayed a part of its own at 1.7 x the threshold); a clearly bluer one stays apart."""
+    rng = np.random.default_rng(0)
+    fg = np.ones((96, 96), bool)
+    for blue, joins in ((30, True), (60, False)):
+        rgb = np.clip(np.array([60, 110, 60]) + rng.integers(-2, 3, (96, 96, 3)), 0, 255)
+        rgb[40:50, 40:50] = (60, 110, 60 + blue)
+        parts = _colour_only_parts(rgb.astype(np.uint8), fg.astype(np.int32))
+        assert (parts[45, 45] == parts[5, 5]) == joins, blue
+    rgb[40:50, 40:50] = (60, 110, 90)
+    parts = _colour_only_parts(rgb.astype(np.uint8), fg.astype(np.int32), no_depth_fragment_cost=1.7)
+    assert parts[45, 45] != parts[5, 5]
+
+
 def test_white_label_on_a_grey_part_is_no_highlight():
     """A grey part has no hue to tell a highlight from a white label or button on it."""
     rng = np.random.default_rng(0)

@@ -109,6 +109,13 @@ class ClassicalConfig:
     highlight_area: float = 0.05
     highlight_hue_deg: float = 20.0
     no_depth_highlight_share: float = 0.7
+    # without depth a fragment has no geometric cue to stay apart, and light cuts photos into
+    # more of them (a spoon mirroring its saucer, a lit saucer's halves, the blended rim of a
+    # silhouette): 2.5 x the threshold (30 at threshold 12) rather than 1.7. scikit-image's
+    # coffee cup over ten encodings and crops: 10.2 -> 7.9 parts; clean and photo seeds 0 / 3
+    # without depth: 4-11 % fewer parts, best-match IoU -0.002 to -0.006, material purity
+    # within 0.0006 (docs/segment.md, *Fragments without depth*)
+    no_depth_fragment_cost: float = 2.5
     # grouping of repeated pieces (four legs, two arms: one physical part, one finish):
     # regions that do not touch are grouped when their appearance is nearly identical and
     # their size and shape are alike; 0 disables
@@ -134,7 +141,7 @@ class ClassicalConfig:
         return replace(self, threshold=self.no_depth_threshold, edge_weight=self.no_depth_edge_weight,
                        texture_weight=self.no_depth_texture_weight, lightness_weight=self.no_depth_lightness_weight,
                        orient_weight=self.no_depth_orient_weight, hue_weight=self.no_depth_hue_weight,
-                       highlight_share=self.no_depth_highlight_share)
+                       highlight_share=self.no_depth_highlight_share, fragment_cost=self.no_depth_fragment_cost)
 
 
 def _weighted_lab(rgb: np.ndarray, lw: float) -> np.ndarray:
