@@ -41,7 +41,7 @@ def coffee_variants(rgb: np.ndarray) -> dict[str, np.ndarray]:
             "crop": rgb[4:, 4:], "crop_right": rgb[:, :-8], "mirror": rgb[:, ::-1],
             "scaled_0.9": cv2.resize(rgb, None, fx=0.9, fy=0.9, interpolation=cv2.INTER_AREA),
             "blur_0.7": cv2.GaussianBlur(rgb, (0, 0), 0.7),
-            "noise_2": np.clip(rgb + noise, 0, 255).astype(np.uint8)}
+            "noise_2": np.clip(np.rint(rgb + noise), 0, 255).astype(np.uint8)}
 
 
 def write_sources(src: Path) -> list[str]:
@@ -80,6 +80,15 @@ def _dim(rgb: np.ndarray, fg: np.ndarray) -> np.ndarray:
     return out
 
 
+def _view_entry(ws: Path, name: str) -> dict:
+    """The segment record's entry of the photo's one view; a view segment failed on stops
+    the benchmark with its reason."""
+    entry = json.loads((ws / "objects" / name / "segment.json").read_text())["views"]["000"]
+    if entry.get("status") != "ok":
+        raise SystemExit(f"{name}: segment failed on its view: {entry.get('reason', 'no reason given')}")
+    return entry
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sheet", default=None, help="write the overlay sheet here (JPEG)")
@@ -99,14 +108,14 @@ def main() -> None:
             subprocess.run(cli + ["ingest", str(src), str(ws), "-q"], check=True, stdout=subprocess.DEVNULL)
             subprocess.run(cli + ["segment", str(ws), "-q", *extra], check=True, stdout=subprocess.DEVNULL)
             for name in ("coffee", "coffee_as_shipped", "motorcycle"):
-                entry = json.loads((ws / "objects" / name / "segment.json").read_text())["views"]["000"]
+                entry = _view_entry(ws, name)
                 fg = read_label_png(ws / "objects" / name / entry["foreground"]) > 0
                 parts = read_label_png(ws / "objects" / name / entry["parts"])
                 parts_of[(name, label)] = (fg, parts)
                 print(f"{name}, {label}: foreground {entry['foreground_source']} ({fg.mean():.3f} of the image), "
                       f"{int(parts.max())} parts")
-            counts = sorted(int(read_label_png(ws / "objects" / v / json.loads(
-                (ws / "objects" / v / "segment.json").read_text())["views"]["000"]["parts"]).max()) for v in variants)
+            counts = sorted(int(read_label_png(ws / "objects" / v / _view_entry(ws, v)["parts"]).max())
+                            for v in variants)
             within = sum(c <= 8 for c in counts)
             print(f"coffee, {label}, {len(counts)} variants ({', '.join(v.removeprefix('coffee_') for v in variants)}): "
                   f"parts {counts[0]}-{counts[-1]}, median {counts[len(counts) // 2]}, {within} of {len(counts)} at most 8")

@@ -145,3 +145,28 @@ def test_cli_exit_status_and_status_after_a_failed_object_comes_back(tmp_path, c
     assert "0 failed" in fixed.output and "3 already finished" not in fixed.output
     out = json.loads(cli_run("status", ws.root, "--json").output)["stages"]["rasterize"]
     assert out["done"] == 3 and out["failed"] == 0
+
+
+def test_shard_whose_objects_all_failed_is_painted_on_the_pool_once_they_are_back(tmp_path, monkeypatch):
+    """Retrying a current shard's missing objects stops at the first success: the rest are
+    painted with the shard on the pool, a window at a time, not all up front in the main
+    thread with every object's rows held (it did: all 12 before the first row)."""
+    import threading
+
+    import physlabel.stages.rasterize as r
+
+    ws = _workspace(tmp_path, n=12, views=2)
+    images = [ws.object_file(o, v["image"]) for o in ws.object_ids() for v in ws.object_record(o)["views"]]
+    for image in images:  # say the image folder was not mounted on the first run
+        shutil.move(image, image.with_suffix(".kept"))
+    assert rasterize(ws, progress=False, threads=2).counts["failed"] == 12
+    for image in images:
+        shutil.move(image.with_suffix(".kept"), image)
+    on_main_thread = []
+    paint = r._paint_object
+    monkeypatch.setattr(r, "_paint_object", lambda *a: (on_main_thread.append(
+        threading.current_thread() is threading.main_thread()), paint(*a))[1])
+    again = rasterize(ws, progress=False, threads=2)
+    assert again.counts["done"] == 12 and again.counts["failed"] == 0
+    assert sum(on_main_thread) <= 3  # one retried per shard (train, validation, test)
+    assert len(on_main_thread) == 12  # and none painted twice

@@ -114,7 +114,7 @@ class ClassicalConfig:
     # silhouette): 2.5 x the threshold (30 at threshold 12) rather than 1.7. scikit-image's
     # coffee cup as shipped 11 -> 8 parts, its nine variants (bench_real_photos.py) 9-12 ->
     # 7-9; the synth corpora without depth: 4-14 % fewer parts, best-match IoU -0.001 to
-    # -0.012, material purity within 0.0009 (docs/segment.md, *Fragments without depth*)
+    # -0.012, material purity within 0.0013 (docs/segment.md, *Fragments without depth*)
     no_depth_fragment_cost: float = 2.5
     # grouping of repeated pieces (four legs, two arms: one physical part, one finish):
     # regions that do not touch are grouped when their appearance is nearly identical and

@@ -318,11 +318,7 @@ def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress:
         for shard in plan["shards"]:
             path = data_dir / shard["file"]
             present = None if force else _objects_held_current(path, shard)
-            # an object the current shard lacks failed when it was written: it gets another
-            # try first, and the shard is rewritten only when one now succeeds (one that
-            # fails for good does not cost its shard's other objects a rewrite every run)
-            retried = {o: _paint_object(ws, config, physics, o) for o in shard["objects"]
-                       if present is not None and o not in present}
+            retried = {} if present is None else _retry_missing(ws, config, physics, shard, present)
             if present is not None and all(outcome.status == FAILED for outcome, _ in retried.values()):
                 report.counts[SKIPPED] += len(present)
                 for outcome, _ in retried.values():
@@ -355,6 +351,20 @@ def _rasterize(ws: Workspace, config: RasterizeConfig, *, force: bool, progress:
     ws.write_report("rasterize", {**report.as_dict(), "config": vars(config), "version": __version__,
                                   "splits": counts, "excluded": excluded})
     return report
+
+
+def _retry_missing(ws: Workspace, config: RasterizeConfig, physics: PhysicsCache, shard: dict[str, Any],
+                   present: set[str]) -> dict[str, tuple[Outcome, Any]]:
+    """The objects a current shard lacks failed when it was written: each gets another try,
+    in plan order, up to the first that succeeds (then the shard is rewritten, and the
+    others are painted with it on the pool; only that one's rows are held meanwhile). One
+    that fails for good so costs its shard's other objects no rewrite every run."""
+    retried = {}
+    for object_id in (o for o in shard["objects"] if o not in present):
+        retried[object_id] = _paint_object(ws, config, physics, object_id)
+        if retried[object_id][0].status != FAILED:
+            break
+    return retried
 
 
 def _paint_object(ws: Workspace, config: RasterizeConfig, physics: PhysicsCache, object_id: str) -> tuple[Outcome, Any]:
