@@ -74,6 +74,13 @@ def load_image(path: str | Path, *, max_pixels: int = MAX_PIXELS, data: bytes | 
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise ItemError(f"image {path.name} is unreadable or truncated ({exc})") from None
     fmt, mode = im.format, im.mode
+    frames = getattr(im, "n_frames", 1)
+    # an MPO (a phone's JPEG with a preview or a second eye appended) is its first image by
+    # definition; other files of several frames (an animation, a multi-page TIFF) have no
+    # one view to take, and the first frame is no silent answer
+    if frames > 1 and fmt != "MPO":
+        raise ItemError(f"image {path.name} holds {frames} frames (an animation or a multi-page {fmt}); "
+                        "give one still image per view")
     reusable = (fmt, mode) in _REUSABLE and _png_bit_depth(data) == 8
     if _exif_orientation(im) != 1:
         # a phone photo stored sideways with an EXIF orientation tag: OpenCV's decoder turns

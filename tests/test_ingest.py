@@ -167,3 +167,44 @@ def test_sideways_phone_photo_is_stored_upright_for_every_reader(tmp_path):
     segment(ws, progress=False)
     entry = ws.read_record("segment", "phone")["views"]["000"]
     assert read_label_png(ws.object_file("phone", entry["parts"])).shape == (320, 240)
+
+
+def test_webp_tiff_and_bmp_views_are_stored_as_png_with_their_pixels(tmp_path):
+    """Photos come as WebP (web scrapes), TIFF (scanners, microscopes) and BMP too: the folder
+    layout listed only PNG and JPEG, and said of such an object "no view images"."""
+    from PIL import Image
+
+    from physlabel.imageio import read_rgb
+
+    rng = np.random.default_rng(0)
+    pixels = rng.integers(0, 256, (40, 48, 3), dtype=np.uint8)
+    (tmp_path / "src" / "mixed").mkdir(parents=True)
+    Image.fromarray(pixels).save(tmp_path / "src" / "mixed" / "000.webp", lossless=True)
+    Image.fromarray(pixels).save(tmp_path / "src" / "mixed" / "001.tif")
+    Image.fromarray(pixels).save(tmp_path / "src" / "mixed" / "002.bmp")
+    report, ws = _ingest(tmp_path / "src", tmp_path / "ws")
+    assert report.counts["done"] == 1
+    views = ws.object_record("mixed")["views"]
+    assert [v["name"] for v in views] == ["000", "001", "002"]
+    for view in views:
+        image = ws.object_file("mixed", view["image"])
+        assert image.suffix == ".png" and np.array_equal(read_rgb(image), pixels), view["name"]
+
+
+def test_animations_and_multi_page_files_are_refused_naming_their_frames(tmp_path):
+    """A file of several frames has no one view to take (the first frame was taken
+    silently); a phone's MPO JPEG, whose extra image is a preview, is its first image."""
+    from PIL import Image
+
+    from physlabel.imageio import read_rgb
+
+    frames = [Image.fromarray(np.full((32, 32, 3), c, np.uint8)) for c in (60, 200)]
+    for name, file, kw in (("anim", "000.webp", {}), ("pages", "000.tiff", {}), ("phone", "000.jpg", {"format": "MPO"})):
+        (tmp_path / "src" / name).mkdir(parents=True)
+        frames[0].save(tmp_path / "src" / name / file, save_all=True, append_images=frames[1:], **kw)
+    report, ws = _ingest(tmp_path / "src", tmp_path / "ws")
+    assert report.counts["done"] == 1 and report.counts["failed"] == 2
+    reasons = " ".join(report.reasons)
+    assert "000.webp holds 2 frames" in reasons and "000.tiff holds 2 frames" in reasons
+    view = ws.object_record("phone")["views"][0]
+    assert read_rgb(ws.object_file("phone", view["image"])).mean() < 100  # the first image

@@ -7,7 +7,7 @@ from physlabel.errors import ItemError
 from physlabel.fsutil import printable, safe_join
 from physlabel.ingest.common import SourceObject, SourceView, present, read_json_inside
 
-IMAGE_EXTS = (".png", ".jpg", ".jpeg")
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".webp", ".tif", ".tiff", ".bmp")  # others are stored as PNG
 DEPTH_EXTS = (".npy", ".png", ".exr")
 
 
