@@ -191,6 +191,16 @@ def test_webp_tiff_and_bmp_views_are_stored_as_png_with_their_pixels(tmp_path):
         assert image.suffix == ".png" and np.array_equal(read_rgb(image), pixels), view["name"]
 
 
+def test_a_folder_of_photos_in_an_unread_format_says_what_it_holds(tmp_path):
+    (tmp_path / "src" / "phone").mkdir(parents=True)
+    for name in ("IMG_0001.HEIC", "IMG_0002.HEIC", "notes.txt"):
+        (tmp_path / "src" / "phone" / name).write_bytes(b"x")
+    report, _ = _ingest(tmp_path / "src", tmp_path / "ws")
+    assert report.counts["failed"] == 1
+    reason = " ".join(report.reasons)
+    assert "no view images" in reason and "it holds 2 .heic, 1 .txt file(s)" in reason
+
+
 def test_animations_and_multi_page_files_are_refused_naming_their_frames(tmp_path):
     """A file of several frames has no one view to take (the first frame was taken
     silently); a phone's MPO JPEG, whose extra image is a preview, is its first image."""

@@ -19,6 +19,18 @@ def _first_existing(folder: Path, stem: str, exts: tuple[str, ...]) -> Path | No
     return None
 
 
+def _other_files_note(root: Path) -> str:
+    """What the folder holds instead, so that a folder of, say, .heic photos says so."""
+    others: dict[str, int] = {}
+    for p in root.iterdir():
+        if present(p) and p.suffix and p.name not in ("cameras.json", "meta.json"):
+            others[p.suffix.lower()] = others.get(p.suffix.lower(), 0) + 1
+    if not others:
+        return ""
+    listed = ", ".join(f"{n} {printable(ext)}" for ext, n in sorted(others.items(), key=lambda kv: -kv[1])[:3])
+    return f"; it holds {listed} file(s): convert the photos to one of those formats"
+
+
 class FolderLayout:
     name = "folder"
 
@@ -71,7 +83,8 @@ class FolderLayout:
                 gt_parts=_first_existing(root / "gt" / "parts", name, (".png",)) if gt is not None else None,
             ))
         if not views and not errors:
-            errors.append({"view": "-", "reason": f"no view images ({', '.join(IMAGE_EXTS)}) in {object_id}/"})
+            errors.append({"view": "-", "reason": f"no view images ({', '.join(IMAGE_EXTS)}) in {object_id}/"
+                           + _other_files_note(root)})
         return SourceObject(object_id=object_id, views=views, mass_kg=meta.get("mass_kg"), split=meta.get("split"),
                             gt_parts=gt, view_errors=errors, source=f"folder:{object_id}", root=root)
 
