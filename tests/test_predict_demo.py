@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
 import factories as f
 
@@ -53,11 +54,14 @@ def test_predict_any_size_and_bad_files(run, tmp_path):
     _write(tmp_path / "alpha.png", rgba)
     _write(tmp_path / "blank.png", np.full((50, 50, 3), 240, np.uint8))
     (tmp_path / "broken.png").write_bytes(b"\x89PNG not really")
-    results = predict_images([tmp_path / n for n in ("wide.png", "alpha.png", "broken.png", "blank.png")], run,
-                             tmp_path / "out", device="cpu", progress=False)
-    assert [r["image"].split("/")[-1] for r in results] == ["wide.png", "alpha.png", "broken.png", "blank.png"]
+    frames = [Image.fromarray(_object_on_light(60, 60, (10, 50, 10, 50), seed)) for seed in (0, 1)]
+    frames[0].save(tmp_path / "anim.webp", save_all=True, append_images=frames[1:])  # no one image to take
+    names = ("wide.png", "alpha.png", "broken.png", "blank.png", "anim.webp")
+    results = predict_images([tmp_path / n for n in names], run, tmp_path / "out", device="cpu", progress=False)
+    assert [r["image"].split("/")[-1] for r in results] == list(names)
     by_name = {r["image"].split("/")[-1]: r for r in results}
     assert "error" in by_name["broken.png"]
+    assert "holds 2 frames" in by_name["anim.webp"]["error"]
     assert "foreground estimate is empty" in by_name["blank.png"]["error"]  # never the whole image
     assert not (tmp_path / "out" / "blank").exists()
     for name, shape in (("wide.png", (60, 140)), ("alpha.png", (90, 70))):
