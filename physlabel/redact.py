@@ -10,6 +10,7 @@ from typing import Iterable
 from urllib.parse import urlsplit, urlunsplit
 
 MASK = "***"
+SHORT_SECRET = 8  # characters: a shorter secret is masked only where it stands alone
 # scheme://user:password@ up to the host: the characters RFC 3986 allows in userinfo
 # (unreserved, %-escapes, sub-delims, ':'), and a raw '@' in the password (greedy, up to the
 # last '@' before anything else)
@@ -22,7 +23,12 @@ def redact(text: str, secrets: Iterable[str | None] = ()) -> str:
     stores a URL, a server's message or an error that may hold one passes through here."""
     text = _URL_CREDENTIALS.sub(rf"\1{MASK}@", text)
     for secret in sorted({s for s in secrets if s}, key=len, reverse=True):  # longest first: no partial leftovers
-        text = text.replace(secret, MASK)
+        if len(secret) < SHORT_SECRET:
+            # a short key ("EMPTY", as vLLM setups use, or "1") stands alone wherever it is
+            # the key; inside a word it is some other text, which stays readable
+            text = re.sub(rf"(?<![A-Za-z0-9]){re.escape(secret)}(?![A-Za-z0-9])", MASK, text)
+        else:
+            text = text.replace(secret, MASK)
     return text
 
 

@@ -153,6 +153,9 @@ def test_redact_masks_url_credentials_and_secrets_and_leaves_the_rest():
     assert redact("http://u:p@ss@h:1") == "http://***@h:1"  # a raw '@' in the password
     assert redact('{"url":"http://u:p@h:1","to":"a@b"}') == '{"url":"http://***@h:1","to":"a@b"}'
     assert redact("Bearer sk-1 and sk-1x", ["sk-1", "sk-1x", None]) == "Bearer *** and ***"
+    # a short key is masked where it stands alone, not inside the words of a message
+    assert redact("key=EMPTY: EMPTYING the cache, 1 of 10", ["EMPTY", "1"]) == "key=***: EMPTYING the cache, *** of 10"
+    assert redact("token abcdefgh1 in xabcdefgh1y", ["abcdefgh1"]) == "token *** in x***y"  # a long one anywhere
     assert redact("http://127.0.0.1:8000 me@example.org") == "http://127.0.0.1:8000 me@example.org"
     for password in ("pa;ss", "a,b", "it's", "x=y&z"):  # sub-delims RFC 3986 allows unescaped
         assert redact(f"at http://bob:{password}@host:8000/v1") == "at http://***@host:8000/v1"
