@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import io
 import stat
+import struct
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,18 +70,23 @@ def load_image(path: str | Path, *, max_pixels: int = MAX_PIXELS, data: bytes | 
         if min(w, h) < MIN_SIDE:
             raise ItemError(f"image {path.name} is too small ({w}x{h}; need at least {MIN_SIDE} px a side)")
         im.load()
+        frames = _full_frames(im)  # after load: counting seeks through the file
     except ItemError:
         raise
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-        raise ItemError(f"image {path.name} is unreadable or truncated ({exc})") from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, TypeError, struct.error, EOFError) as exc:
+        # (PIL raises the last three for a damaged frame index or a cut-short animation)
+        raise ItemError(f"image {path.name} is unreadable or truncated ({exc or type(exc).__name__})") from None
     fmt, mode = im.format, im.mode
-    frames = getattr(im, "n_frames", 1)
     # an MPO (a phone's JPEG with a preview or a second eye appended) is its first image by
-    # definition; other files of several frames (an animation, a multi-page TIFF) have no
-    # one view to take, and the first frame is no silent answer
+    # definition; other files of several full-size frames (an animation, a multi-page TIFF)
+    # have no one image to take, and the first frame is no silent answer
     if frames > 1 and fmt != "MPO":
-        raise ItemError(f"image {path.name} holds {frames} frames (an animation or a multi-page {fmt}); "
-                        "give one still image per view")
+        raise ItemError(f"image {path.name} holds {frames} frames (an animation or several pages); "
+                        "give one still image")
+    if mode == "F" or mode == "I" and not _within_16_bits(np.asarray(im)):
+        # (PIL opens some 16-bit PNGs as "I": those fit, and are scaled below)
+        raise ItemError(f"image {path.name} holds {'floating-point' if mode == 'F' else '32-bit'} values "
+                        "(a depth or data map?), not an 8- or 16-bit image")
     reusable = (fmt, mode) in _REUSABLE and _png_bit_depth(data) == 8
     if _exif_orientation(im) != 1:
         # a phone photo stored sideways with an EXIF orientation tag: OpenCV's decoder turns
@@ -112,6 +118,24 @@ def load_image(path: str | Path, *, max_pixels: int = MAX_PIXELS, data: bytes | 
     if not ok:
         raise ItemError(f"image {path.name} could not be re-encoded")
     return LoadedImage(rgb=rgb, alpha=alpha, data=buf.tobytes(), ext=".png", reencoded=True)
+
+
+def _within_16_bits(values: np.ndarray) -> bool:
+    return values.size == 0 or 0 <= int(values.min()) and int(values.max()) <= 65535
+
+
+def _full_frames(im: Image.Image) -> int:
+    """Frames of full size: a TIFF's reduced-resolution pages (a thumbnail, the levels of a
+    pyramid, flagged in NewSubfileType) are copies of its image, not more images."""
+    frames = getattr(im, "n_frames", 1)
+    if frames == 1 or im.format != "TIFF":
+        return frames
+    full = 0
+    for i in range(frames):
+        im.seek(i)
+        full += not int(im.tag_v2.get(254, 0)) & 1
+    im.seek(0)
+    return full
 
 
 def decode_bgr(data: bytes) -> np.ndarray:

@@ -169,9 +169,10 @@ def test_sideways_phone_photo_is_stored_upright_for_every_reader(tmp_path):
     assert read_label_png(ws.object_file("phone", entry["parts"])).shape == (320, 240)
 
 
-def test_webp_tiff_and_bmp_views_are_stored_as_png_with_their_pixels(tmp_path):
-    """Photos come as WebP (web scrapes), TIFF (scanners, microscopes) and BMP too: the folder
-    layout listed only PNG and JPEG, and said of such an object "no view images"."""
+def test_webp_and_bmp_views_are_stored_as_png_with_their_pixels_and_a_tiff_is_no_view(tmp_path):
+    """Photos come as WebP (web scrapes) and BMP too: the folder layout listed only PNG and
+    JPEG, and said of such an object "no view images". A TIFF beside the views is as often a
+    depth or data map as a photo, and stays out (as a view it came out black)."""
     from PIL import Image
 
     from physlabel.imageio import read_rgb
@@ -180,41 +181,91 @@ def test_webp_tiff_and_bmp_views_are_stored_as_png_with_their_pixels(tmp_path):
     pixels = rng.integers(0, 256, (40, 48, 3), dtype=np.uint8)
     (tmp_path / "src" / "mixed").mkdir(parents=True)
     Image.fromarray(pixels).save(tmp_path / "src" / "mixed" / "000.webp", lossless=True)
-    Image.fromarray(pixels).save(tmp_path / "src" / "mixed" / "001.tif")
-    Image.fromarray(pixels).save(tmp_path / "src" / "mixed" / "002.bmp")
+    Image.fromarray(pixels).save(tmp_path / "src" / "mixed" / "001.bmp")
+    Image.fromarray(np.full((40, 48), 1.5, np.float32)).save(tmp_path / "src" / "mixed" / "000_depth.tif")
     report, ws = _ingest(tmp_path / "src", tmp_path / "ws")
     assert report.counts["done"] == 1
     views = ws.object_record("mixed")["views"]
-    assert [v["name"] for v in views] == ["000", "001", "002"]
+    assert [v["name"] for v in views] == ["000", "001"]
     for view in views:
         image = ws.object_file("mixed", view["image"])
         assert image.suffix == ".png" and np.array_equal(read_rgb(image), pixels), view["name"]
 
 
 def test_a_folder_of_photos_in_an_unread_format_says_what_it_holds(tmp_path):
-    (tmp_path / "src" / "phone").mkdir(parents=True)
+    (tmp_path / "src" / "phone" / "more").mkdir(parents=True)
     for name in ("IMG_0001.HEIC", "IMG_0002.HEIC", "notes.txt"):
         (tmp_path / "src" / "phone" / name).write_bytes(b"x")
     report, _ = _ingest(tmp_path / "src", tmp_path / "ws")
     assert report.counts["failed"] == 1
     reason = " ".join(report.reasons)
-    assert "no view images" in reason and "it holds 2 .heic, 1 .txt file(s)" in reason
+    assert "no view images" in reason and "(it holds 2 .heic, 1 .txt, 1 folder;" in reason
 
 
-def test_animations_and_multi_page_files_are_refused_naming_their_frames(tmp_path):
-    """A file of several frames has no one view to take (the first frame was taken
-    silently); a phone's MPO JPEG, whose extra image is a preview, is its first image."""
-    from PIL import Image
+def test_animations_multi_page_files_and_data_maps_are_refused_naming_why(tmp_path):
+    """A file of several full-size frames has no one image to take (the first frame was
+    taken silently), nor has a map of floating-point values; a phone's MPO JPEG, whose extra
+    image is a preview, is its first image, and so is a TIFF whose second page is its
+    thumbnail (a reduced-resolution page)."""
+    from PIL import Image, TiffImagePlugin
 
-    from physlabel.imageio import read_rgb
+    from physlabel.errors import ItemError
+    from physlabel.imageio import load_image, read_rgb
 
-    frames = [Image.fromarray(np.full((32, 32, 3), c, np.uint8)) for c in (60, 200)]
-    for name, file, kw in (("anim", "000.webp", {}), ("pages", "000.tiff", {}), ("phone", "000.jpg", {"format": "MPO"})):
+    def save_two_frames(path, **kw):  # fresh images each time: a save leaves its settings on them
+        first, second = (Image.fromarray(np.full((32, 32, 3), c, np.uint8)) for c in (60, 200))
+        first.save(path, save_all=True, append_images=[second], **kw)
+
+    for name, file, kw in (("anim", "000.webp", {}), ("apng", "000.png", {}), ("phone", "000.jpg", {"format": "MPO"})):
         (tmp_path / "src" / name).mkdir(parents=True)
-        frames[0].save(tmp_path / "src" / name / file, save_all=True, append_images=frames[1:], **kw)
+        save_two_frames(tmp_path / "src" / name / file, **kw)
     report, ws = _ingest(tmp_path / "src", tmp_path / "ws")
     assert report.counts["done"] == 1 and report.counts["failed"] == 2
     reasons = " ".join(report.reasons)
-    assert "000.webp holds 2 frames" in reasons and "000.tiff holds 2 frames" in reasons
+    assert "000.webp holds 2 frames" in reasons and "000.png holds 2 frames" in reasons
     view = ws.object_record("phone")["views"][0]
     assert read_rgb(ws.object_file("phone", view["image"])).mean() < 100  # the first image
+
+    # TIFFs reach load_image through predict and ABO-500's paths
+    save_two_frames(tmp_path / "pages.tif")
+    with pytest.raises(ItemError, match="pages.tif holds 2 frames"):
+        load_image(tmp_path / "pages.tif")
+    thumb = Image.fromarray(np.full((16, 16, 3), 200, np.uint8))
+    with TiffImagePlugin.AppendingTiffWriter(str(tmp_path / "thumbnail.tif"), new=True) as out:
+        for page, subfile_type in ((Image.fromarray(np.full((32, 32, 3), 60, np.uint8)), 0), (thumb, 1)):
+            # NewSubfileType 1: a reduced-resolution copy
+            page.save(out, format="TIFF", tiffinfo={254: subfile_type})
+            out.newFrame()
+    assert load_image(tmp_path / "thumbnail.tif").rgb.mean() < 100
+    Image.fromarray(np.full((32, 32), 0.4, np.float32)).save(tmp_path / "depth.tif")
+    with pytest.raises(ItemError, match="depth.tif holds floating-point values"):
+        load_image(tmp_path / "depth.tif")
+
+
+
+def test_a_damaged_frame_index_is_an_unreadable_image_not_a_crash(tmp_path):
+    """Counting frames reads the file past its first image: a TIFF whose pointer to a next
+    page is garbage, or an animation cut short, raised TypeError / struct.error (an
+    "unexpected" failure, and predict stopped) where it is an unreadable image."""
+    import io
+    import struct
+
+    from PIL import Image
+
+    from physlabel.errors import ItemError
+    from physlabel.imageio import load_image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.full((32, 32, 3), 9, np.uint8)).save(buf, "TIFF")
+    data = bytearray(buf.getvalue())
+    assert data[:2] == b"II"  # little-endian, as PIL writes
+    ifd = struct.unpack("<I", data[4:8])[0]
+    entries = struct.unpack("<H", data[ifd:ifd + 2])[0]
+    at = ifd + 2 + 12 * entries  # the offset of the next page's directory
+    data[at:at + 4] = struct.pack("<I", len(data) - 3)
+    frames = [Image.fromarray(np.full((32, 32, 3), c, np.uint8)) for c in (60, 200, 120)]
+    gif = io.BytesIO()
+    frames[0].save(gif, "GIF", save_all=True, append_images=frames[1:])
+    for name, damaged in (("pages.tif", bytes(data)), ("cut.gif", gif.getvalue()[:len(gif.getvalue()) // 2 + 60])):
+        with pytest.raises(ItemError, match=f"{name} is unreadable or truncated"):
+            load_image(tmp_path / name, data=damaged)

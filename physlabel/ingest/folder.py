@@ -7,7 +7,9 @@ from physlabel.errors import ItemError
 from physlabel.fsutil import printable, safe_join
 from physlabel.ingest.common import SourceObject, SourceView, present, read_json_inside
 
-IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".webp", ".tif", ".tiff", ".bmp")  # others are stored as PNG
+# WebP and BMP are stored as PNG; not TIFF: next to the views it is as often a depth or
+# data map as a photo
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
 DEPTH_EXTS = (".npy", ".png", ".exr")
 
 
@@ -21,14 +23,17 @@ def _first_existing(folder: Path, stem: str, exts: tuple[str, ...]) -> Path | No
 
 def _other_files_note(root: Path) -> str:
     """What the folder holds instead, so that a folder of, say, .heic photos says so."""
-    others: dict[str, int] = {}
+    kinds: dict[str, int] = {}
     for p in root.iterdir():
-        if present(p) and p.suffix and p.name not in ("cameras.json", "meta.json"):
-            others[p.suffix.lower()] = others.get(p.suffix.lower(), 0) + 1
-    if not others:
+        if p.name.startswith(".") or p.name in ("cameras.json", "meta.json"):
+            continue
+        kind = "folder" if p.is_dir() else printable(p.suffix.lower()).encode("unicode_escape").decode() or "file"
+        kinds[kind] = kinds.get(kind, 0) + 1
+    if not kinds:
         return ""
-    listed = ", ".join(f"{n} {printable(ext)}" for ext, n in sorted(others.items(), key=lambda kv: -kv[1])[:3])
-    return f"; it holds {listed} file(s): convert the photos to one of those formats"
+    ranked = sorted(kinds.items(), key=lambda kv: (-kv[1], kv[0]))
+    listed = ", ".join(f"{n} {kind}" for kind, n in ranked[:3]) + (f" and {len(ranked) - 3} other kinds" if len(ranked) > 3 else "")
+    return f" (it holds {listed}; views go directly in the object's folder, as PNG or JPEG)"
 
 
 class FolderLayout:
