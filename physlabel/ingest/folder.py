@@ -32,7 +32,9 @@ def _other_files_note(root: Path) -> str:
     if not kinds:
         return ""
     ranked = sorted(kinds.items(), key=lambda kv: (-kv[1], kv[0]))
-    listed = ", ".join(f"{n} {kind}" for kind, n in ranked[:3]) + (f" and {len(ranked) - 3} other kinds" if len(ranked) > 3 else "")
+    listed = ", ".join(f"{n} {kind}" for kind, n in ranked[:3])
+    if len(ranked) > 3:
+        listed += f" and {len(ranked) - 3} other kinds"
     return f" (it holds {listed}; views go directly in the object's folder, as PNG or JPEG)"
 
 
