@@ -243,6 +243,7 @@ def test_animations_multi_page_files_and_data_maps_are_refused_naming_why(tmp_pa
 
 
 
+@pytest.mark.filterwarnings("ignore:Corrupt EXIF data")  # PIL says so of the damaged TIFF
 def test_a_damaged_frame_index_is_an_unreadable_image_not_a_crash(tmp_path):
     """Counting frames reads the file past its first image: a TIFF whose pointer to a next
     page is garbage, or an animation cut short, raised TypeError / struct.error (an
