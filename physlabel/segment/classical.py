@@ -532,9 +532,9 @@ class _Graph:
             flat = labels.ravel()
             area = np.bincount(flat, minlength=n).astype(np.float64)
             rgb = np.stack([np.bincount(self.rep, self.node[:, 7 + c], n) for c in range(3)], 1)
-            perp, chroma, sat = _chromatic(rgb / np.maximum(area, 1.0)[:, None])
-            a = np.concatenate([labels[:, :-1].ravel(), labels[:-1, :].ravel()])
-            b = np.concatenate([labels[:, 1:].ravel(), labels[1:, :].ravel()])
+            mean = rgb / np.maximum(area, 1.0)[:, None]
+            perp, chroma, sat = _chromatic(mean)
+            a, b = _pairs(labels)
             cross = a != b
             a, b = a[cross], b[cross]
             key, count = np.unique(np.concatenate([a * n + b, b * n + a]), return_counts=True)
@@ -545,9 +545,8 @@ class _Graph:
             first[1:] = ka[order][1:] != ka[order][:-1]
             src, dst, shared = ka[order][first], kb[order][first], count[order][first]
             ok = (src > 0) & (dst > 0) & (shared >= cfg.highlight_share * outline[src]) \
-                & (area[src] <= cfg.highlight_area * area[dst])
+                & (area[src] <= cfg.highlight_area * area[dst]) & (area[src] < area[dst])
             src, dst = src[ok], dst[ok]
-            mean = rgb / np.maximum(area, 1.0)[:, None]
             same_hue = (sat[src] > cfg.chromatic_saturation) & (sat[dst] > cfg.chromatic_saturation) \
                 & (_hue_degrees(perp, chroma, src, dst) <= cfg.highlight_hue_deg)
             white = (sat[src] <= cfg.chromatic_saturation) & (sat[dst] > cfg.chromatic_saturation) \
@@ -557,12 +556,9 @@ class _Graph:
                 break
             lut = np.arange(n)
             lut[src[take]] = dst[take]
-            for _ in range(64):  # a highlight joining a region that joins another
-                nxt = lut[lut]
-                if (nxt == lut).all():
-                    break
-                lut = nxt
-            self.rep = lut[self.rep]
+            # a highlight joining a region that joins another: each joins a larger one, so
+            # the chains end
+            self.rep = _roots(lut)[self.rep]
         return self.rep
 
     def scores(self, root: np.ndarray) -> dict[int, float]:
