@@ -22,7 +22,8 @@ each part is one call (the figures say so: calls = parts).
    efficiency = achieved / offered. The client uses `--panel-workers` as the command's
    default does (the CPUs available), started before the clock (a long run starts them once). CPU use during
    the run of the client (its process and the panel workers, without their start) and of
-   the server is reported, so the point where this machine's cores saturate shows.
+   the server is reported, so the point where this machine's cores saturate shows, and
+   the most requests the server held at once (every request in flight, when it equals N).
 3. The HTTP client alone: the same server and in-flight levels, --http-requests distinct
    ready-made images (random bytes of a panel's size with their digest made beforehand,
    as the panel workers hand them over; base64 in the client) sent through the cached
@@ -217,7 +218,8 @@ def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) ->
         self1, kids1 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
         server_cpu = _process_cpu_s(server.pid) - server_cpu0
         stats = Transport(connect_timeout=5, read_timeout=5).request("GET", url + "/_stats", headers={})
-        server_span = json.loads(stats.data)["span_s"]  # the server's busy span: first request to last answer
+        stats = json.loads(stats.data)
+        server_span = stats["span_s"]  # the server's busy span: first request to last answer
     client_cpu = sum(getattr(b, k) - getattr(a, k) for a, b in ((self0, self1), (kids0, kids1))
                      for k in ("ru_utime", "ru_stime")) - workers_cpu0
     made, parts = ws.read_report("query")["calls_made"], parts_in(ws)
@@ -226,7 +228,7 @@ def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) ->
             "offered_parts_per_s": offered, "achieved_parts_per_s": made / seconds,
             "efficiency": made / seconds / offered, "server_span_s": server_span,
             "steady_parts_per_s": made / server_span, "steady_efficiency": made / server_span / offered,
-            "client_cores": client_cpu / seconds,
+            "client_cores": client_cpu / seconds, "server_most_in_flight": stats["most_in_flight"],
             "server_cores": server_cpu / seconds, "done": report.counts["done"]}
 
 
@@ -295,12 +297,13 @@ def main() -> None:
               f"{all_cores['ratio_to_one_process']:.2f}x the one-process figure")
         runs = [concurrency_run(tmp / "template", tmp / "ws", n, args.delay) for n in args.in_flight]
     print(f"{'in flight':>9} {'offered/s':>10} {'achieved/s':>11} {'efficiency':>10} {'steady/s':>9} {'steady eff':>10} "
-          f"{'client cores':>12} {'server cores':>12} {'calls':>6} {'parts':>6}")
+          f"{'client cores':>12} {'server cores':>12} {'most held':>9} {'calls':>6} {'parts':>6}")
     for r in runs:
         print(f"{r['in_flight']:>9} {r['offered_parts_per_s']:>10.0f} {r['achieved_parts_per_s']:>11.1f} "
               f"{r['efficiency']:>10.3f} {r['steady_parts_per_s']:>9.1f} {r['steady_efficiency']:>10.3f} "
-              f"{r['client_cores']:>12.2f} {r['server_cores']:>12.2f} {r['calls']:>6} {r['parts']:>6}")
-    print("(achieved/efficiency: over the whole stage; steady: over the server's busy span, first request to last answer)")
+              f"{r['client_cores']:>12.2f} {r['server_cores']:>12.2f} {r['server_most_in_flight']:>9} {r['calls']:>6} {r['parts']:>6}")
+    print("(achieved/efficiency: over the whole stage; steady: over the server's busy span, first request to last answer;"
+          " most held: the most requests the server held at once)")
     best = max(runs, key=lambda r: r["achieved_parts_per_s"])
     print(f"saturation: at most {best['achieved_parts_per_s']:.0f} parts/s here ({best['in_flight']} in flight; "
           f"client {best['client_cores']:.2f} + server {best['server_cores']:.2f} of {os.cpu_count()} cores)")

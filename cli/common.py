@@ -22,7 +22,8 @@ class FiniteFloatRange(click.FloatRange):
 
 force_option = click.option("--force", is_flag=True, help="Redo objects that are already finished.")
 workers_option = click.option("--workers", type=click.IntRange(1), default=1, show_default=True,
-                              help="Objects processed in parallel (local process pool).")
+                              help="Worker processes (local), or Ray actors with --executor ray. Stages that wait "
+                                   "on a model server (query, refine) also run several objects on threads in each.")
 quiet_option = click.option("-q", "--quiet", is_flag=True, help="No progress bar.")
 
 

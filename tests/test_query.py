@@ -238,7 +238,7 @@ def test_fake_server_counts_its_delay_from_arrival_and_reports_its_busy_span():
 
     t = Transport(connect_timeout=5, read_timeout=5)
     with FakeVLMServer(delay_s=0.2) as server:
-        assert json.loads(t.request("GET", server.url + "/_stats", headers={}).data) == {"posts": 0, "span_s": None}
+        assert json.loads(t.request("GET", server.url + "/_stats", headers={}).data) == {"posts": 0, "most_in_flight": 0, "span_s": None}
         start = time.monotonic()
         for _ in range(2):
             t.request("POST", server.url + "/v1/chat/completions", body=b"{}", headers={"Content-Type": "application/json"})

@@ -11,8 +11,9 @@ import atexit
 import multiprocessing
 import os
 import threading
-import time
 from concurrent.futures import ProcessPoolExecutor
+
+from physlabel.stages.process_threads import exit_with_parent
 
 _POOLS: dict[int, ProcessPoolExecutor] = {}
 _LOCK = threading.Lock()
@@ -46,18 +47,8 @@ def _start_worker(parent: int) -> None:
 
     os.nice(WORKER_NICE)
     cv2.setNumThreads(1)
-    _exit_with_parent(parent)
+    exit_with_parent(parent)
 
-
-def _exit_with_parent(parent: int) -> None:
-    """Exit when the process that started this one is gone (killed, say), instead of
-    waiting forever on a queue nobody writes to."""
-    def watch() -> None:
-        while os.getppid() == parent:
-            time.sleep(1.0)
-        os._exit(0)
-
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def close_panel_pools() -> None:

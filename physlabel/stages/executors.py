@@ -12,6 +12,7 @@ from typing import Any, Callable, Iterable, Iterator, Protocol, TypeVar
 
 from tqdm import tqdm
 
+from physlabel.stages.process_threads import map_on_process_threads
 from physlabel.stages.report import Outcome, StageReport, make_tally
 
 Work = Callable[[Any], Outcome]
@@ -28,8 +29,9 @@ class Executor(Protocol):
 
 @dataclass(frozen=True)
 class LocalExecutor:
-    """Sequential, `workers` processes (CPU-bound stages) or `threads` threads (stages that
-    wait on a server; only when workers is 1)."""
+    """Sequential, `workers` processes (CPU-bound stages), `threads` threads (stages that
+    wait on a server), or both: `workers` processes of `threads` threads each
+    (stages/process_threads.py)."""
 
     workers: int = 1
 
@@ -38,11 +40,12 @@ class LocalExecutor:
         start = time.perf_counter()
         bar = tqdm(total=len(items), desc=name, unit="obj", disable=not progress, dynamic_ncols=True)
         tally = make_tally(report, bar)
-        threads = threads if self.workers <= 1 else 1
         try:
             if (self.workers <= 1 and threads <= 1) or len(items) <= 1:
                 for item in items:
                     tally(work(item))
+            elif self.workers > 1 and threads > 1:
+                map_on_process_threads(items, work, processes=self.workers, threads=threads, tally=tally)
             else:
                 pool_type = ProcessPoolExecutor if self.workers > 1 else ThreadPoolExecutor
                 with pool_type(max_workers=max(self.workers, threads)) as pool:

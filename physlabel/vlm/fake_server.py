@@ -5,7 +5,8 @@ can inject faults per request: slow answers, HTTP 500, 429 with Retry-After, mal
 JSON content, a wrong material, a truncated body, a hang past the client's timeout, an
 answer cut off by the token budget (`length`: half the content, finish_reason "length"),
 or a refusal (HTTP 400, 401, 403, 404, 407, 413, 422) whose message echoes the request's
-Authorization header, as some servers' messages do.
+Authorization header, as some servers' messages do. It counts the most requests it held
+at once, and can hold every answer until a number of them are in flight.
 Binds to 127.0.0.1 only.
 """
 from __future__ import annotations
@@ -44,7 +45,7 @@ class FakeVLMServer:
     def __init__(self, *, answer_fn: Callable[[dict[str, Any]], str] = default_answer, delay_s: float = 0.0,
                  faults: Callable[[int], str | None] | None = None, slow_s: float = 0.5, hang_s: float = 3.0,
                  retry_after: str = "1", log_path: str | None = None, models: tuple[str, ...] = ("m",),
-                 version: str | None = None, keep_requests: bool = True):
+                 version: str | None = None, keep_requests: bool = True, hold_until_in_flight: int | None = None):
         self.models = models  # what GET /v1/models and /api/tags list (the client's preflight)
         self.version = version  # what GET /version answers (vLLM's; None: 404 like other servers)
         self.answer_fn, self.delay_s, self.faults = answer_fn, delay_s, faults or (lambda i: None)
@@ -58,6 +59,11 @@ class FakeVLMServer:
         # the server's view of a run: from the first request's arrival to the last answer sent
         self.first_arrival: float | None = None
         self.last_answer: float | None = None
+        self.in_flight = self.most_in_flight = 0  # POSTs read and not yet answered
+        # answers wait until this many requests were in flight at once (at most hang_s): a
+        # test sees how many requests a client keeps in flight without racing a clock
+        self.hold_until_in_flight = hold_until_in_flight
+        self._changed = threading.Condition(self._lock)
         server = self
 
         class Handler(BaseHTTPRequestHandler):
@@ -86,10 +92,17 @@ class FakeVLMServer:
                 self._send(200, json.dumps(body).encode())
 
             def do_POST(self):
+                with server._lock:
+                    server.in_flight += 1
+                    server.most_in_flight = max(server.most_in_flight, server.in_flight)
+                    server._changed.notify_all()
                 try:
                     self._handle()
                 except (BrokenPipeError, ConnectionResetError):
                     pass  # the client gave up (a timeout it was meant to hit)
+                finally:
+                    with server._lock:
+                        server.in_flight -= 1
 
             def _handle(self):
                 arrived = time.monotonic()  # the headers are in: the delay counts from here
@@ -102,6 +115,9 @@ class FakeVLMServer:
                 with server._lock:
                     index = server._count
                     server._count += 1
+                    if server.hold_until_in_flight:
+                        server._changed.wait_for(lambda: server.most_in_flight >= server.hold_until_in_flight,
+                                                 timeout=server.hang_s)
                     if server.first_arrival is None:
                         server.first_arrival = arrived
                     if server.keep_requests:
@@ -164,10 +180,11 @@ class FakeVLMServer:
         self._thread = threading.Thread(target=self._httpd.serve_forever, daemon=True)
 
     def stats(self) -> dict[str, Any]:
-        """POSTs received, and seconds from the first one's arrival to the last 200 answer."""
+        """POSTs received, the most in flight at once, and seconds from the first one's
+        arrival to the last 200 answer."""
         with self._lock:
             span = None if self.first_arrival is None or self.last_answer is None else self.last_answer - self.first_arrival
-            return {"posts": self._count, "span_s": span}
+            return {"posts": self._count, "most_in_flight": self.most_in_flight, "span_s": span}
 
     @property
     def url(self) -> str:
