@@ -45,19 +45,21 @@ def map_on_process_threads(items: list[Any], work: Callable[[Any], Outcome], *, 
     their records either way, so a rerun goes on from there."""
     ctx = multiprocessing.get_context("spawn")  # the caller may run threads already
     tasks, results, stop = ctx.Queue(), ctx.Queue(), ctx.Event()
-    procs = [ctx.Process(target=_serve, args=(work, threads, tasks, results, stop, os.getpid()), daemon=True,
-                         name=f"physlabel-worker-{i}") for i in range(processes)]
-    for proc in procs:
-        proc.start()
-    for task in enumerate(items):
-        tasks.put(task)
-    for _ in range(processes * threads):
-        tasks.put(None)  # one per thread: no more items
+    procs: list = []
     pending, error, clean = len(items), None, False
     try:
+        for i in range(processes):
+            proc = ctx.Process(target=_serve, args=(work, threads, tasks, results, stop, os.getpid()), daemon=True,
+                               name=f"physlabel-worker-{i}")
+            proc.start()  # pickles the work: a stage that does not pickle stops here
+            procs.append(proc)
+        for item in items:
+            tasks.put((item,))
+        for _ in range(processes * threads):
+            tasks.put(None)  # one per thread: no more items
         while pending:
             try:
-                _, kind, value = results.get(timeout=_POLL_S)
+                kind, value = results.get(timeout=_POLL_S)
             except queue.Empty:
                 if any(p.exitcode not in (None, 0) for p in procs):
                     raise BrokenProcessPool("a worker process ended abruptly (killed, or out of memory); "
@@ -75,7 +77,7 @@ def map_on_process_threads(items: list[Any], work: Callable[[Any], Outcome], *, 
         for proc in procs:
             if clean:
                 proc.join()
-            else:  # interrupted, or a worker died: the others would wait on work never sent
+            else:  # interrupted, or a worker died: the others stop now
                 proc.terminate()
                 proc.join()
         tasks.cancel_join_thread()  # items never taken must not hold this process's exit
@@ -90,14 +92,13 @@ def _serve(work: Callable[[Any], Outcome], threads: int, tasks, results, stop, p
 
     def loop() -> None:
         while (task := tasks.get()) is not None:
-            index, item = task
             if stop.is_set():
-                results.put((index, _CANCELLED, None))
+                results.put((_CANCELLED, None))
                 continue
             try:
-                results.put((index, _OK, work(item)))
+                results.put((_OK, work(task[0])))
             except BaseException as exc:  # noqa: BLE001 - the driver decides; it must hear of every item
-                results.put((index, _RAISED, _picklable(exc)))
+                results.put((_RAISED, _picklable(exc)))
 
     pool = [threading.Thread(target=loop, name=f"item-{i}") for i in range(threads)]
     for thread in pool:
