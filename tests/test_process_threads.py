@@ -76,3 +76,19 @@ def test_a_worker_that_dies_raises_instead_of_waiting_forever():
 
     with pytest.raises(BrokenProcessPool, match="ended abruptly"):
         map_on_process_threads(["a", "die", "b"], Work(), processes=2, threads=2, tally=lambda o: None)
+
+
+def test_a_worker_may_start_processes_of_its_own(tmp_path):
+    """Query's panel workers inside each of --workers' processes (the Python API allows
+    it; the CLI keeps them to one process): a daemonic worker could start none."""
+    for i in range(2):
+        f.folder_object(tmp_path / "src", f"obj{i:02d}", views=1)
+    ingest(tmp_path / "src", tmp_path / "ws", progress=False)
+    ws = Workspace.open(tmp_path / "ws")
+    for o in ws.object_ids():
+        f.segment_record(ws, o)
+    with FakeVLMServer() as server:
+        stage = QueryStage(backend="http", panel_workers=1,
+                           backend_options={"url": server.url, "model": "m", "concurrency": 8})
+        report = run_stage(ws, stage, workers=2, progress=False)
+    assert report.counts["done"] == 2, ws.failures("query")

@@ -49,7 +49,9 @@ def map_on_process_threads(items: list[Any], work: Callable[[Any], Outcome], *, 
     pending, error, clean = len(items), None, False
     try:
         for i in range(processes):
-            proc = ctx.Process(target=_serve, args=(work, threads, tasks, results, stop, os.getpid()), daemon=True,
+            # not daemonic, so a stage may start processes of its own (query's panel workers);
+            # the finally below and exit_with_parent end them
+            proc = ctx.Process(target=_serve, args=(work, threads, tasks, results, stop, os.getpid()),
                                name=f"physlabel-worker-{i}")
             proc.start()  # pickles the work: a stage that does not pickle stops here
             procs.append(proc)
@@ -101,10 +103,17 @@ def _serve(work: Callable[[Any], Outcome], threads: int, tasks, results, stop, p
                 results.put((_RAISED, _picklable(exc)))
 
     pool = [threading.Thread(target=loop, name=f"item-{i}") for i in range(threads)]
-    for thread in pool:
-        thread.start()
-    for thread in pool:
-        thread.join()
+    try:
+        for thread in pool:
+            thread.start()
+        for thread in pool:
+            thread.join()
+    finally:
+        # what the work started in this process (query's panel workers) ends with it: a
+        # multiprocessing child joins its own children before it exits
+        close = getattr(work, "close", None)
+        if close is not None:
+            close()
 
 
 def _picklable(exc: BaseException) -> BaseException:

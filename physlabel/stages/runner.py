@@ -138,6 +138,12 @@ class ObjectWork:
             prune(ws, object_id, produced)
         return outcome
 
+    def close(self) -> None:
+        """In each worker process, after its last object: what the stage started there ends
+        (physlabel/stages/process_threads.py; the driver closes its own copy in run_stage)."""
+        if hasattr(self.stage, "close"):
+            self.stage.close()
+
     def _record(self, upstream_fp: str) -> Callable[[dict[str, Any]], dict[str, Any]]:
         return lambda produced: {"stage": self.stage.name, "version": __version__, "upstream": upstream_fp,
                                  "config": self.config, "config_fingerprint": self.config_fp, **produced}
