@@ -217,8 +217,7 @@ def concurrency_run(template: Path, dest: Path, in_flight: int, delay: float) ->
         seconds = time.perf_counter() - t0
         self1, kids1 = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
         server_cpu = _process_cpu_s(server.pid) - server_cpu0
-        stats = Transport(connect_timeout=5, read_timeout=5).request("GET", url + "/_stats", headers={})
-        stats = json.loads(stats.data)
+        stats = json.loads(Transport(connect_timeout=5, read_timeout=5).request("GET", url + "/_stats", headers={}).data)
         server_span = stats["span_s"]  # the server's busy span: first request to last answer
     client_cpu = sum(getattr(b, k) - getattr(a, k) for a, b in ((self0, self1), (kids0, kids1))
                      for k in ("ru_utime", "ru_stime")) - workers_cpu0

@@ -50,7 +50,6 @@ def _start_worker(parent: int) -> None:
     exit_with_parent(parent)
 
 
-
 def close_panel_pools() -> None:
     with _LOCK:
         pools = list(_POOLS.values())
