@@ -19,6 +19,8 @@ import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any, Callable
 
+from physlabel.vlm.transport import Headers, TransportError, read_headers
+
 REFUSALS = ("400", "401", "403", "404", "407", "413", "422")  # answered at once with that status
 FAULTS = ("slow", "500", "429", *REFUSALS, "malformed", "wrong_material", "truncated", "hang", "length")
 
@@ -34,6 +36,20 @@ def default_answer(body: dict[str, Any]) -> str:
     return json.dumps({"material": "plastic", "shore_scale": "D", "shore_min": 60, "shore_max": 70, "confidence": 0.9})
 
 
+def without_image_data(raw: bytes) -> bytes:
+    """A request body with the base64 of each data URL left out (`data:image/jpeg;base64,`
+    stays): found with bytes.find, which a JSON decoder's string scan is far slower than."""
+    out, pos = [], 0
+    while (start := raw.find(b";base64,", pos)) >= 0:
+        end = raw.find(b'"', start + 8)
+        if end < 0:
+            break
+        out.append(raw[pos:start + 8])
+        pos = end
+    out.append(raw[pos:])
+    return b"".join(out)
+
+
 class _Server(ThreadingHTTPServer):
     # socketserver listens with a backlog of 5: 64 clients connecting at once overflow it and
     # the refused SYNs are retried a second later, a stall no real server shows (uvicorn,
@@ -45,15 +61,19 @@ class FakeVLMServer:
     def __init__(self, *, answer_fn: Callable[[dict[str, Any]], str] = default_answer, delay_s: float = 0.0,
                  faults: Callable[[int], str | None] | None = None, slow_s: float = 0.5, hang_s: float = 3.0,
                  retry_after: str = "1", log_path: str | None = None, models: tuple[str, ...] = ("m",),
-                 version: str | None = None, keep_requests: bool = True, hold_until_in_flight: int | None = None):
+                 version: str | None = None, keep_requests: bool = True, hold_until_in_flight: int | None = None,
+                 read_images: bool = True):
         self.models = models  # what GET /v1/models and /api/tags list (the client's preflight)
         self.version = version  # what GET /version answers (vLLM's; None: 404 like other servers)
         self.answer_fn, self.delay_s, self.faults = answer_fn, delay_s, faults or (lambda i: None)
         self.slow_s, self.hang_s, self.retry_after = slow_s, hang_s, retry_after
         self.requests: list[dict[str, Any]] = []  # bodies and headers, for tests (not kept when keep_requests is off)
         self.keep_requests = keep_requests
+        # off: data URLs reach answer_fn and the kept bodies without their base64 (most of a
+        # body; JSON-decoding it was a third of this server's CPU), as the benchmarks run it
+        self.read_images = read_images
         self.log_path = log_path
-        self.headers: list[dict[str, str]] = []
+        self.headers: list[Headers] = []  # names looked up in any case
         self._count = 0
         self._lock = threading.Lock()
         # the server's view of a run: from the first request's arrival to the last answer sent
@@ -71,6 +91,27 @@ class FakeVLMServer:
 
             def log_message(self, *args):  # quiet
                 pass
+
+            def parse_request(self):
+                # the request line and headers read by the client's own parser: the standard
+                # library's goes through the e-mail package, 40 % of this server's CPU at 64
+                # requests in flight, on the cores a benchmark's client shares with it
+                self.command, self.close_connection, self.request_version = None, True, "HTTP/1.1"
+                self.requestline = self.raw_requestline.decode("latin-1").rstrip("\r\n")
+                words = self.requestline.split()
+                if len(words) != 3 or words[2] not in ("HTTP/1.0", "HTTP/1.1"):
+                    self.send_error(400, "bad request line")
+                    return False
+                self.command, self.path, self.request_version = words
+                try:
+                    self.headers = read_headers(self.rfile)
+                except TransportError as exc:
+                    self.send_error(400, str(exc))
+                    return False
+                connection = self.headers.get("Connection", "").lower()
+                self.close_connection = connection == "close" or (self.request_version == "HTTP/1.0"
+                                                                  and connection != "keep-alive")
+                return True
 
             def setup(self):
                 super().setup()
@@ -108,7 +149,7 @@ class FakeVLMServer:
                 arrived = time.monotonic()  # the headers are in: the delay counts from here
                 length = int(self.headers.get("Content-Length", 0))
                 raw = self.rfile.read(length) or b"{}"
-                body = json.loads(raw)
+                body = json.loads(raw if server.read_images else without_image_data(raw))
                 if server.log_path:
                     with open(server.log_path, "a") as log:
                         log.write(hashlib.sha1(raw).hexdigest() + "\n")
@@ -122,7 +163,7 @@ class FakeVLMServer:
                         server.first_arrival = arrived
                     if server.keep_requests:
                         server.requests.append(body)
-                        server.headers.append(dict(self.headers))
+                        server.headers.append(self.headers)
                 fault = server.faults(index)
                 if server.delay_s:  # answering delay_s after the request came, however long it took to read
                     time.sleep(max(0.0, arrived + server.delay_s - time.monotonic()))
@@ -167,13 +208,11 @@ class FakeVLMServer:
                                    "usage": {"prompt_tokens": 100, "completion_tokens": 20}}).encode()
 
             def _send(self, code: int, payload: bytes, headers: dict[str, str] | None = None):
-                self.send_response(code)
-                self.send_header("Content-Type", "application/json")
-                self.send_header("Content-Length", str(len(payload)))
-                for k, v in (headers or {}).items():
-                    self.send_header(k, v)
-                self.end_headers()
-                self.wfile.write(payload)
+                # status line, headers and body in one write: one segment for the client to read
+                head = [f"{self.protocol_version} {code} {self.responses.get(code, ('',))[0]}",
+                        "Content-Type: application/json", f"Content-Length: {len(payload)}",
+                        *(f"{k}: {v}" for k, v in (headers or {}).items())]
+                self.wfile.write(("\r\n".join(head) + "\r\n\r\n").encode("latin-1") + payload)
 
         self._httpd = _Server(("127.0.0.1", 0), Handler)
         self._httpd.daemon_threads = True
@@ -209,8 +248,9 @@ def main() -> None:
     ap.add_argument("--log", default=None, help="append a hash of every request body to this file")
     ap.add_argument("--model", action="append", default=None, help="a model name it serves (repeatable; default m)")
     args = ap.parse_args()
-    # a long benchmark would hold every request body otherwise
-    server = FakeVLMServer(delay_s=args.delay, log_path=args.log, models=tuple(args.model or ["m"]), keep_requests=False)
+    # a long benchmark would hold every request body otherwise; its answers need no image
+    server = FakeVLMServer(delay_s=args.delay, log_path=args.log, models=tuple(args.model or ["m"]), keep_requests=False,
+                           read_images=False)
     print(server.url, flush=True)
     server._httpd.serve_forever()
 

@@ -90,7 +90,7 @@ class _Connection:
             if not line:
                 raise _ClosedBeforeAnswer
             version, status = _status(line)
-            headers_in = self._headers()
+            headers_in = read_headers(self.rfile)
             if not 100 <= status < 200:  # interim answers (100 Continue, 103) come before the real one
                 break
         keep = (headers_in.get("connection", "").lower() != "close" if version == "HTTP/1.1"
@@ -111,22 +111,6 @@ class _Connection:
             data, keep = self.rfile.read(), False
         return Response(status=status, headers=headers_in, data=data), keep
 
-    def _headers(self) -> Headers:
-        headers = Headers()
-        for _ in range(MAX_HEADERS):
-            line = self.rfile.readline(MAX_LINE + 1)
-            if len(line) > MAX_LINE:
-                raise TransportError("header line too long")
-            if line in (b"\r\n", b"\n", b""):
-                return headers
-            name, sep, value = line.partition(b":")
-            if not sep:
-                raise TransportError("malformed header line")
-            key = name.strip().decode("latin-1").lower()
-            text = value.strip().decode("latin-1")
-            headers[key] = f"{headers[key]}, {text}" if key in headers else text
-        raise TransportError(f"more than {MAX_HEADERS} headers")
-
     def _chunked(self) -> bytes:
         pieces = []
         while True:
@@ -136,12 +120,31 @@ class _Connection:
             except ValueError:
                 raise TransportError("malformed chunk size") from None
             if size == 0:
-                self._headers()  # trailers, up to the blank line
+                read_headers(self.rfile)  # trailers, up to the blank line
                 return b"".join(pieces)
             piece = self.rfile.read(size + 2)  # the chunk and its CRLF
             if len(piece) < size + 2:
                 raise TransportError("answer cut off inside a chunk")
             pieces.append(piece[:size])
+
+
+def read_headers(rfile) -> Headers:
+    """Header lines up to the blank one, from a binary file: an answer's here, a request's
+    in the mock server (physlabel/vlm/fake_server.py)."""
+    headers = Headers()
+    for _ in range(MAX_HEADERS):
+        line = rfile.readline(MAX_LINE + 1)
+        if len(line) > MAX_LINE:
+            raise TransportError("header line too long")
+        if line in (b"\r\n", b"\n", b""):
+            return headers
+        name, sep, value = line.partition(b":")
+        if not sep:
+            raise TransportError("malformed header line")
+        key = name.strip().decode("latin-1").lower()
+        text = value.strip().decode("latin-1")
+        headers[key] = f"{headers[key]}, {text}" if key in headers else text
+    raise TransportError(f"more than {MAX_HEADERS} headers")
 
 
 def _status(line: bytes) -> tuple[str, int]:
