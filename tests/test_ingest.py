@@ -200,6 +200,7 @@ def test_a_folder_of_photos_in_an_unread_format_says_what_it_holds(tmp_path):
     assert report.counts["failed"] == 1
     reason = " ".join(report.reasons)
     assert "no view images" in reason and "(it holds 2 .heic, 1 .txt, 1 folder;" in reason
+    assert ".webp" in reason and ".bmp" in reason  # every kind it would have read is named
 
 
 def test_animations_multi_page_files_and_data_maps_are_refused_naming_why(tmp_path):

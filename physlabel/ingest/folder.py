@@ -35,7 +35,7 @@ def _other_files_note(root: Path) -> str:
     listed = ", ".join(f"{n} {kind}" for kind, n in ranked[:3])
     if len(ranked) > 3:
         listed += f" and {len(ranked) - 3} other kinds"
-    return f" (it holds {listed}; views go directly in the object's folder, as PNG or JPEG)"
+    return f" (it holds {listed}; views go directly in the object's folder, not in a subfolder of it)"
 
 
 class FolderLayout:
