@@ -90,3 +90,5 @@ def test_without_image_data_leaves_everything_but_the_base64():
     assert json.loads(without_image_data(body)) == {"a": "data:image/png;base64,", "b": ["data:image/jpeg;base64,", "plain"],
                                                     "images": ["R0hJ"]}  # Ollama's bare base64 is kept
     assert without_image_data(b'{"x": 1}') == b'{"x": 1}'
+    text = json.dumps({"prompt": 'say "data:x;base64,QUJD" back', "url": "data:image/png;base64,QUJD"}).encode()
+    assert json.loads(without_image_data(text)) == {"prompt": 'say "data:x;base64,QUJD" back', "url": "data:image/png;base64,"}

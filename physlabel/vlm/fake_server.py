@@ -37,15 +37,20 @@ def default_answer(body: dict[str, Any]) -> str:
 
 
 def without_image_data(raw: bytes) -> bytes:
-    """A request body with the base64 of each data URL left out (`data:image/jpeg;base64,`
-    stays): found with bytes.find, which a JSON decoder's string scan is far slower than."""
-    out, pos = [], 0
-    while (start := raw.find(b";base64,", pos)) >= 0:
-        end = raw.find(b'"', start + 8)
-        if end < 0:
+    """A request body with the base64 of each data URL (a JSON string `"data:...;base64,..."`)
+    left out, `data:image/jpeg;base64,` kept: found with bytes.find, which a JSON decoder's
+    string scan is far slower than. A string with an escape in it is left whole."""
+    out, pos, search = [], 0, 0
+    while (opening := raw.find(b'"data:', search)) >= 0:
+        closing = raw.find(b'"', opening + 1)
+        if closing < 0:
             break
-        out.append(raw[pos:start + 8])
-        pos = end
+        mark = raw.find(b";base64,", opening, closing)
+        escaped = raw[opening - 1:opening] == b"\\" or raw.find(b"\\", opening, closing) >= 0
+        if mark >= 0 and not escaped:
+            out.append(raw[pos:mark + 8])
+            pos = closing
+        search = closing + 1
     out.append(raw[pos:])
     return b"".join(out)
 
