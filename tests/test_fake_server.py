@@ -44,7 +44,7 @@ def test_a_bad_request_line_or_header_gets_400_and_the_server_goes_on():
 
 def test_keep_alive_on_http_1_1_and_closed_after_an_http_1_0_answer():
     with FakeVLMServer() as server:
-        first, sock = _exchange(server.url, b"GET /v1/models HTTP/1.1\r\nHost: x\r\n\r\n", keep_open=True)
+        _, sock = _exchange(server.url, b"GET /v1/models HTTP/1.1\r\nHost: x\r\n\r\n", keep_open=True)
         sock.sendall(b"GET /v1/models HTTP/1.1\r\nHost: x\r\n\r\n")
         assert sock.recv(65536).startswith(b"HTTP/1.1 200")  # the same connection answers again
         sock.close()

@@ -19,7 +19,7 @@ import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any, Callable
 
-from physlabel.vlm.transport import Headers, TransportError, read_headers
+from physlabel.vlm.transport import Headers, TransportError, keeps_alive, read_headers
 
 REFUSALS = ("400", "401", "403", "404", "407", "413", "422")  # answered at once with that status
 FAULTS = ("slow", "500", "429", *REFUSALS, "malformed", "wrong_material", "truncated", "hang", "length")
@@ -113,9 +113,7 @@ class FakeVLMServer:
                 except TransportError as exc:
                     self.send_error(400, str(exc))
                     return False
-                connection = self.headers.get("Connection", "").lower()
-                self.close_connection = connection == "close" or (self.request_version == "HTTP/1.0"
-                                                                  and connection != "keep-alive")
+                self.close_connection = not keeps_alive(self.request_version, self.headers)
                 return True
 
             def setup(self):
@@ -192,11 +190,7 @@ class FakeVLMServer:
                     content = json.dumps({**json.loads(content), "material": "unobtainium"})
                 payload = self._payload(content, finish)
                 if fault == "truncated":
-                    self.send_response(200)
-                    self.send_header("Content-Type", "application/json")
-                    self.send_header("Content-Length", str(len(payload)))
-                    self.end_headers()
-                    self.wfile.write(payload[: len(payload) // 2])
+                    self.wfile.write(self._head(200, len(payload)) + payload[: len(payload) // 2])
                     self.wfile.flush()
                     self.close_connection = True
                     return
@@ -212,12 +206,15 @@ class FakeVLMServer:
                                                 "finish_reason": finish}],
                                    "usage": {"prompt_tokens": 100, "completion_tokens": 20}}).encode()
 
+            def _head(self, code: int, length: int, headers: dict[str, str] | None = None) -> bytes:
+                lines = [f"{self.protocol_version} {code} {self.responses.get(code, ('',))[0]}",
+                         "Content-Type: application/json", f"Content-Length: {length}",
+                         *(f"{k}: {v}" for k, v in (headers or {}).items())]
+                return ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1")
+
             def _send(self, code: int, payload: bytes, headers: dict[str, str] | None = None):
                 # status line, headers and body in one write: one segment for the client to read
-                head = [f"{self.protocol_version} {code} {self.responses.get(code, ('',))[0]}",
-                        "Content-Type: application/json", f"Content-Length: {len(payload)}",
-                        *(f"{k}: {v}" for k, v in (headers or {}).items())]
-                self.wfile.write(("\r\n".join(head) + "\r\n\r\n").encode("latin-1") + payload)
+                self.wfile.write(self._head(code, len(payload), headers) + payload)
 
         self._httpd = _Server(("127.0.0.1", 0), Handler)
         self._httpd.daemon_threads = True

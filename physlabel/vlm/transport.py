@@ -93,8 +93,7 @@ class _Connection:
             headers_in = read_headers(self.rfile)
             if not 100 <= status < 200:  # interim answers (100 Continue, 103) come before the real one
                 break
-        keep = (headers_in.get("connection", "").lower() != "close" if version == "HTTP/1.1"
-                else headers_in.get("connection", "").lower() == "keep-alive")
+        keep = keeps_alive(version, headers_in)
         if method == "HEAD" or status in (204, 304):
             data = b""
         elif "chunked" in headers_in.get("transfer-encoding", "").lower():
@@ -145,6 +144,13 @@ def read_headers(rfile) -> Headers:
         text = value.strip().decode("latin-1")
         headers[key] = f"{headers[key]}, {text}" if key in headers else text
     raise TransportError(f"more than {MAX_HEADERS} headers")
+
+
+def keeps_alive(version: str, headers: Headers) -> bool:
+    """Whether a connection carries another message after this one (either side's view):
+    HTTP/1.1 unless it says close, HTTP/1.0 only when it says keep-alive."""
+    connection = headers.get("connection", "").lower()
+    return connection != "close" if version == "HTTP/1.1" else connection == "keep-alive"
 
 
 def _status(line: bytes) -> tuple[str, int]:
